@@ -1,0 +1,380 @@
+"""Incremental forecasters for the live loop: one pose in, a forecast out.
+
+The live loop hands every received pose, ``(I, J, D)`` in the session's
+units (NaN for a joint the tracker lost), to a forecaster's :meth:`push`
+and asks :meth:`forecast` for the poses of the next ``H`` model frames,
+``(H, I, J, D)``. Three forecasters share that interface:
+
+:class:`ModelForecaster`
+    a trained bundle (HMR or any learned baseline). Each pose is turned into
+    the bundle's model features **once**, when it arrives, and kept in a
+    ring buffer of the last ``T_in`` frames; a forecast runs the network
+    over that buffer (the HMR encoder reads the whole window at once, so
+    the window itself is the model's work, not re-work) and maps the
+    predicted features back to positions.
+:class:`KalmanForecaster`
+    the constant-acceleration Kalman filter closed-loop tools use today,
+    on joint positions, over the same kind of ring buffer (the filter's
+    state after the window is a fixed linear map of it,
+    :func:`labpipe.models.baselines.kalman_ca_weights`, so the offline
+    scoring and the live loop use exactly the same predictor).
+:class:`ObservedForecaster`
+    no prediction: the pose just seen, repeated. Rules on it are what
+    observed-pose triggering does.
+
+Frame rates. A forecaster counts frames, not seconds: model frame ``t + h``
+is ``h / fps`` seconds after frame ``t`` at the *model's* frame rate (the
+bundle's ``fps``). A live source must deliver poses at that rate (a
+replay faster than real time still steps one model frame per pose).
+
+Missing joints. A forecast needs every joint of every frame in the window
+(the networks were trained on complete frames); while any is missing
+:meth:`forecast` returns ``None`` and the loop counts the frame as without
+forecast, until ``T_in`` complete frames have passed again.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from labpipe.bundle import Bundle, check_skeleton
+from labpipe.errors import LabpipeError
+from labpipe.live.chain import ChainOrder, params_positions, pose_params
+from labpipe.skeleton import Skeleton
+
+__all__ = [
+    "Ring",
+    "LiveForecaster",
+    "ModelForecaster",
+    "KalmanForecaster",
+    "ObservedForecaster",
+    "horizon_frames",
+]
+
+
+ArrayLikeRow = NDArray | float
+
+
+def horizon_frames(horizon_ms: float, fps: float) -> int:
+    """Model frames needed to reach ``horizon_ms`` (at least 1)."""
+    return max(1, int(math.ceil(horizon_ms * fps / 1000.0 - 1e-9)))
+
+
+class Ring:
+    """The last ``n`` rows of a stream, always readable as one contiguous array.
+
+    Every row is written twice, at ``i`` and ``i + n`` of a ``2n`` buffer,
+    so the last ``n`` rows are the slice ``[head, head + n)``: reading the
+    window costs no copy and no ``np.roll``.
+
+    Parameters
+    ----------
+    n : int
+        Window length (frames).
+    shape : tuple
+        Shape of one row (e.g. ``(I, D)`` model features of one frame).
+    dtype
+        Storage type (float32 for network inputs).
+    """
+
+    def __init__(self, n: int, shape: tuple[int, ...], dtype: np.dtype | type = np.float64) -> None:
+        if n < 1:
+            raise ValueError(f"ring length must be >= 1, got {n}")
+        self.n = int(n)
+        self._buf = np.full((2 * self.n,) + tuple(shape), np.nan, dtype=dtype)
+        self._next = 0  # slot the next row goes to, in [0, n)
+        self.count = 0  # rows pushed so far (saturates at no limit)
+
+    def push(self, row: ArrayLikeRow) -> None:
+        self._buf[self._next] = row
+        self._buf[self._next + self.n] = row
+        self._next = (self._next + 1) % self.n
+        self.count += 1
+
+    @property
+    def full(self) -> bool:
+        return self.count >= self.n
+
+    def window(self) -> NDArray:
+        """The last ``n`` rows, oldest first, ``(n, *shape)`` (a view: copy to keep)."""
+        return self._buf[self._next : self._next + self.n]
+
+    def last(self, k: int = 1) -> NDArray:
+        """The last ``k <= n`` rows, oldest first."""
+        return self._buf[self._next + self.n - k : self._next + self.n]
+
+    def reset(self) -> None:
+        self._buf[:] = np.nan
+        self._next = 0
+        self.count = 0
+
+
+class LiveForecaster(Protocol):
+    """What the live loop needs of a forecaster (module docstring)."""
+
+    name: str
+    horizon_s: NDArray[np.float64]  # (H,) seconds after the newest pose
+
+    def push(self, pose: NDArray[np.float64]) -> None: ...
+
+    def forecast(self) -> NDArray[np.float64] | None: ...
+
+    def reset(self) -> None: ...
+
+
+class _CompleteCounter:
+    """Frames since the last frame with a missing joint (so a window is complete when >= T_in)."""
+
+    def __init__(self) -> None:
+        self.run = 0
+
+    def update(self, pose: NDArray[np.float64]) -> None:
+        self.run = self.run + 1 if np.isfinite(pose).all() else 0
+
+
+# --------------------------------------------------------------------------
+# Frame codecs: pose -> model features of one frame, predicted features -> poses
+# --------------------------------------------------------------------------
+
+
+class _LiexCodec:
+    """The ``liex_lie`` / ``liex_transport`` features (:mod:`labpipe.protocols.liex`), one frame at a time.
+
+    Per frame: the reference's causal smoothing (fish: mean of the last 3
+    raw frames, the first frame standing in for the frames before the
+    recording, as :func:`labpipe.predict.encode_session` does), root-centring,
+    then the bundle's rotation features. Decoding places the predicted
+    posture at the last smoothed root position with the median bone lengths
+    of the window (the protocol's choice: lengths from the observed frames).
+    """
+
+    def __init__(self, kind: str, species: str, n_ind: int, n_joints: int, t_in: int) -> None:
+        from labpipe.protocols import liex as P
+
+        self.kind = kind
+        self.taps = P.SMOOTH_WINDOW if species == "fish" else 1
+        self.chain = ChainOrder(P.parents(n_joints))
+        # rotation_features: reference frames, all 3 components; transport_features: y and z
+        self.frames, self.cols = ("reference", [0, 1, 2]) if kind == "liex_lie" else ("transport", [1, 2])
+        self.raw = Ring(self.taps, (n_ind, n_joints, 3))
+        self.lengths = Ring(t_in, (n_ind, n_joints))
+        self.root = np.zeros((n_ind, 3))
+
+    def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
+        if self.raw.count == 0:  # edge padding: the first frame fills the smoothing taps
+            for _ in range(self.taps - 1):
+                self.raw.push(pose)
+        self.raw.push(pose)
+        smooth = self.raw.window().mean(axis=0)  # (I, J, 3)
+        self.root = smooth[:, 0].copy()
+        params = np.stack([pose_params(s - s[:1], self.chain, self.frames) for s in smooth])  # (I, J, 6)
+        self.lengths.push(params[..., 3])
+        return params[:, 1:, self.cols].reshape(len(smooth), -1)  # (I, F), rotation_/transport_features
+
+    def decode(self, feats: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(H, I, F)`` features -> ``(H, I, J, 3)`` positions."""
+        lengths = np.median(self.lengths.window(), axis=0)  # (I, J)
+        h, i, _ = feats.shape
+        params = np.zeros((h, i, len(self.chain.parents), 6))
+        params[:, :, 1:, self.cols] = feats.reshape(h, i, -1, len(self.cols))
+        params[:, :, 1:, 3] = lengths[None, :, 1:]
+        return params_positions(params, self.chain) + self.root[None, :, None, :]
+
+    def reset(self) -> None:
+        self.raw.reset()
+        self.lengths.reset()
+
+
+class _SessionLieCodec:
+    """The ``session_lie`` features (:mod:`labpipe.features`), one frame at a time.
+
+    Per frame: inverse kinematics in transport frames gives the bone
+    rotations; the root's displacement since the previous frame is the
+    travel. Decoding integrates the predicted displacements from the newest
+    root position and runs forward kinematics with the median bone lengths
+    of the window (the fitted session's lengths are the median over the
+    whole recording, which a live loop does not have).
+    """
+
+    def __init__(self, bundle: Bundle, n_ind: int, n_joints: int, t_in: int) -> None:
+        from labpipe.features import LieFeatures
+
+        self.lf = LieFeatures.from_dict(bundle.features)
+        self.chain = ChainOrder(self.lf.parents)
+        self.lengths = Ring(t_in, (n_ind, n_joints))
+        self.prev_root: NDArray[np.float64] | None = None
+        self.root = np.zeros((n_ind, len(self.lf.roots), self.lf.dims))
+
+    def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
+        lf = self.lf
+        xyz = pose if lf.dims == 3 else np.concatenate([pose, np.zeros(pose.shape[:-1] + (1,))], axis=-1)
+        params = np.stack([pose_params(p, self.chain) for p in xyz])  # (I, J, 6), transport frames
+        root = params[:, lf.roots, 3 : 3 + lf.dims]  # (I, R, D)
+        vel = np.zeros_like(root) if self.prev_root is None else root - self.prev_root
+        self.prev_root = root
+        self.root = root
+        self.lengths.push(params[..., 3])
+        rot = params[:, lf.bones][..., lf.components]
+        raw = np.concatenate([vel.reshape(len(pose), -1), rot.reshape(len(pose), -1)], axis=-1)
+        return lf.normalize(raw)
+
+    def decode(self, feats: NDArray[np.float64]) -> NDArray[np.float64]:
+        lengths = np.median(self.lengths.window(), axis=0)  # (I, J)
+        pos = self.lf.decode(np.swapaxes(feats, 0, 1), self.root, lengths)  # (I, H, J, D)
+        return np.swapaxes(pos, 0, 1)
+
+    def reset(self) -> None:
+        self.lengths.reset()
+        self.prev_root = None
+
+
+def _codec(bundle: Bundle, skeleton: Skeleton, n_ind: int, t_in: int, source: str):
+    kind = bundle.features.get("kind")
+    if kind in ("liex_lie", "liex_transport"):
+        return _LiexCodec(kind, bundle.features["species"], n_ind, skeleton.n_joints, t_in)
+    if kind == "session_lie":
+        return _SessionLieCodec(bundle, n_ind, skeleton.n_joints, t_in)
+    if kind == "h36m_expmap":
+        raise LabpipeError(
+            f"{source}: this model reads Human3.6M exponential maps, which a live pose stream does not carry; "
+            "train a model on keypoint sessions (protocol 'sessions') for live use"
+        )
+    raise LabpipeError(f"{source}: this labpipe cannot run models with features of kind {kind!r} live")
+
+
+class ModelForecaster:
+    """A trained bundle, fed one pose at a time (module docstring).
+
+    Parameters
+    ----------
+    bundle : Bundle
+        From :func:`labpipe.bundle.load_bundle`.
+    skeleton : Skeleton
+        The live stream's skeleton; refused unless it is the bundle's.
+    horizon_ms : float
+        Furthest lead time the rules need; the network decodes
+        ``ceil(horizon_ms * fps / 1000)`` frames and no more.
+    n_individuals : int
+        Animals per pose (each is forecast independently, batched).
+    source : str
+        Name used in error messages (the bundle path).
+    threads : int
+        torch intra-op threads for the forward pass (1 keeps the loop's
+        latency steady on a small machine).
+    """
+
+    def __init__(self, bundle: Bundle, skeleton: Skeleton, horizon_ms: float, n_individuals: int = 1,
+                 source: str = "<bundle>", threads: int = 1) -> None:
+        check_skeleton(bundle, skeleton.to_toml(), source)
+        self.name = bundle.kind
+        self.t_in = int(bundle.experiment.get("windows", {}).get("input", 50))
+        self.fps = float(bundle.fps)
+        self.horizon = horizon_frames(horizon_ms, self.fps)
+        self.horizon_s = np.arange(1, self.horizon + 1) / self.fps
+        self.codec = _codec(bundle, skeleton, n_individuals, self.t_in, source)
+        torch.set_num_threads(max(1, int(threads)))
+        self.model = bundle.build("cpu")
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.feats: Ring | None = None
+        self.complete = _CompleteCounter()
+
+    def push(self, pose: NDArray[np.float64]) -> None:
+        """Add the newest pose ``(I, J, D)``; its features are computed here, once."""
+        self.complete.update(pose)
+        f = self.codec.encode(pose)
+        if self.feats is None:
+            self.feats = Ring(self.t_in, f.shape, np.float32)
+        self.feats.push(f)
+
+    def forecast(self) -> NDArray[np.float64] | None:
+        """``(H, I, J, D)`` poses at ``horizon_s`` after the newest pose, or ``None`` (module docstring)."""
+        if self.feats is None or self.complete.run < self.t_in:
+            return None
+        window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(self.feats.window(), 0, 1)))  # (I, T, F)
+        with torch.inference_mode():
+            pred = self.model(window, self.horizon).numpy()  # (I, H, F)
+        return self.codec.decode(np.swapaxes(pred, 0, 1).astype(np.float64))
+
+    def reset(self) -> None:
+        self.codec.reset()
+        self.feats = None
+        self.complete = _CompleteCounter()
+
+
+class KalmanForecaster:
+    """Constant-acceleration Kalman filter on every joint coordinate (module docstring).
+
+    Parameters
+    ----------
+    fps : float
+        Frame rate of the stream; the filter steps one frame per pose.
+    horizon_ms : float
+        Furthest lead time needed.
+    window : int
+        Frames the filter runs over (default 50, the models' input window).
+    process_noise, measurement_noise : float
+        ``q`` (session units² per frame⁵, white-noise jerk) and ``r``
+        (session units², tracking noise variance); see
+        :class:`labpipe.models.baselines.KalmanCA`. The defaults suit mm-scale
+        tracking at 25–100 Hz; rig files can override them.
+    """
+
+    def __init__(self, fps: float, horizon_ms: float, window: int = 50,
+                 process_noise: float = 1e-2, measurement_noise: float = 1.0) -> None:
+        from labpipe.models.baselines import kalman_ca_weights
+
+        self.name = "kalman"
+        self.fps = float(fps)
+        self.t_in = int(window)
+        self.horizon = horizon_frames(horizon_ms, self.fps)
+        self.horizon_s = np.arange(1, self.horizon + 1) / self.fps
+        m = kalman_ca_weights(self.t_in, process_noise, measurement_noise)  # (3, T)
+        tau = np.arange(1, self.horizon + 1, dtype=np.float64)
+        coeff = np.stack([np.ones_like(tau), tau, 0.5 * tau * tau], axis=1)  # (H, 3)
+        self.weights = coeff @ m  # (H, T): forecast = weights @ window, per coordinate
+        self.positions: Ring | None = None
+        self.complete = _CompleteCounter()
+
+    def push(self, pose: NDArray[np.float64]) -> None:
+        self.complete.update(pose)
+        if self.positions is None:
+            self.positions = Ring(self.t_in, pose.shape)
+        self.positions.push(pose)
+
+    def forecast(self) -> NDArray[np.float64] | None:
+        if self.positions is None or self.complete.run < self.t_in:
+            return None
+        win = self.positions.window()  # (T, I, J, D)
+        return np.tensordot(self.weights, win, axes=(1, 0))  # (H, I, J, D)
+
+    def reset(self) -> None:
+        self.positions = None
+        self.complete = _CompleteCounter()
+
+
+class ObservedForecaster:
+    """No prediction: the newest pose stands for every horizon (observed-pose triggering)."""
+
+    def __init__(self, fps: float, horizon_ms: float = 0.0) -> None:
+        self.name = "observed"
+        self.fps = float(fps)
+        self.horizon = horizon_frames(horizon_ms, self.fps)
+        self.horizon_s = np.arange(1, self.horizon + 1) / self.fps
+        self._last: NDArray[np.float64] | None = None
+
+    def push(self, pose: NDArray[np.float64]) -> None:
+        self._last = pose
+
+    def forecast(self) -> NDArray[np.float64] | None:
+        if self._last is None or not np.isfinite(self._last).all():
+            return None
+        return np.broadcast_to(self._last, (self.horizon,) + self._last.shape)
+
+    def reset(self) -> None:
+        self._last = None
