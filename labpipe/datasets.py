@@ -28,11 +28,21 @@ trains and is evaluated through one harness with one set of metrics:
     transport frames instead of the reference's world-referenced ones
     (:func:`labpipe.protocols.liex.transport_features`); predictions are
     turned back into the reference's vector for its metric.
+``features = "canonical"`` (``liex``): heading-canonical features
+    (:func:`labpipe.protocols.liex.canonical_features`): the first bone's
+    yaw, unwrapped and relative to the window's last observed frame, its
+    pitch, and the body's transport rotations in its own heading frame.
+    Training sequences keep the absolute unwrapped yaw; every window cut
+    from them is made relative by ``ForecastData.window_transform``. The
+    features have a left-right mirror (``mirror_signs``) and a
+    differentiable decoder to positions (``positions_torch``) for the
+    ``position`` loss.
 ``features = "xyz"`` (``liex``) gives the XYZ baseline's input:
     root-centred joint coordinates, evaluated in position units only.
 
 Validation windows come from held-out blocks (``validation_fraction`` of
-the frames, every k-th block of twice the window length; ``validation =
+the frames, every k-th block of ``validation_block`` frames, by default twice
+the training window; ``validation =
 "tail"`` holds out each sequence's tail instead) of the training
 sequences: training subjects only, never the test subject.
 """
@@ -88,6 +98,14 @@ class ForecastData:
     notes: list[str] = field(default_factory=list)
     #: per-dimension weights of the ``linearized`` loss, (D,), or None where it is not defined
     loss_weights: np.ndarray | None = None
+    #: ``window_transform(windows, t_in)``: makes windows (N, L, D) cut from ``train`` / ``validation``
+    #: window-relative (their frame ``t_in - 1`` is the reference); None where sequences are model space already
+    window_transform: Callable[[np.ndarray, int], np.ndarray] | None = None
+    #: (D,) signs that mirror a model-space frame left-right (augmentation), or None
+    mirror_signs: np.ndarray | None = None
+    #: differentiable model features (..., D) -> positions (..., J, 3) in units of the median bone length, for
+    #: the ``position`` loss; None where it is not defined
+    positions_torch: Callable[[Any], Any] | None = None
 
 
 def split_validation(seqs: list[np.ndarray], fraction: float, block: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -146,7 +164,10 @@ def _split(exp: Experiment, seqs: list[np.ndarray]) -> tuple[list[np.ndarray], l
         return split_tail(seqs, fraction)
     if how != "blocks":
         raise InputError(exp.path, f"[data] validation must be 'blocks' or 'tail', found {how!r}")
-    block = 2 * (exp.windows.input + exp.windows.output)
+    block = exp.data.get("validation_block", 2 * (exp.windows.input + exp.windows.output))
+    if not isinstance(block, int) or isinstance(block, bool) or block < exp.windows.input + exp.windows.output:
+        raise InputError(exp.path, f"[data] validation_block must be an integer of at least one training window "
+                                   f"({exp.windows.input + exp.windows.output} frames), found {block!r}")
     return split_validation(seqs, fraction, block)
 
 
@@ -220,8 +241,8 @@ def _liex(exp: Experiment) -> ForecastData:
         raise InputError(exp.path, f"[data] species must be one of {', '.join(P.SPLITS)}, found {species!r}")
     root = _root(exp, "../shared/data/liex")
     kind = exp.data.get("features", "lie")
-    if kind not in ("lie", "transport", "xyz"):
-        raise InputError(exp.path, f"[data] features must be 'lie', 'transport' or 'xyz', found {kind!r}")
+    if kind not in ("lie", "transport", "canonical", "xyz"):
+        raise InputError(exp.path, f"[data] features must be 'lie', 'transport', 'canonical' or 'xyz', found {kind!r}")
     skeleton = load_skeleton(f"liex-{species}")
     t_in, t_out = exp.windows.input, exp.windows.test_output
     feats, positions = P.test_windows(root, species)
@@ -241,6 +262,10 @@ def _liex(exp: Experiment) -> ForecastData:
     elif kind == "transport":
         train_seqs = [P.transport_features(p) for p in train_pos]
         windows = P.transport_features(positions).astype(np.float32)
+    elif kind == "canonical":
+        train_seqs = [P.canonical_features(p, reference=None) for p in train_pos]  # absolute unwrapped yaw
+        windows = P.canonical_features(positions, reference=t_in - 1).astype(np.float32)
+        ref_heading = P.heading_pitch(positions[:, t_in - 1])[:, 0]  # (N,) yaw of the last observed frame
     else:
         train_seqs = [p.reshape(len(p), -1) for p in train_pos]
         windows = positions.reshape(len(positions), positions.shape[1], -1).astype(np.float32)
@@ -254,6 +279,9 @@ def _liex(exp: Experiment) -> ForecastData:
         if kind == "transport":
             pred_pos = P.transport_to_positions(pred.astype(np.float64), lengths[:, None, :])
             pred_ref = P.rotation_features(pred_pos)  # the reference's vector of the predicted poses
+        elif kind == "canonical":
+            pred_pos = P.canonical_to_positions(pred.astype(np.float64), lengths[:, None, :], ref_heading[:, None])
+            pred_ref = P.rotation_features(pred_pos)
         else:
             pred_pos = P.features_to_positions(pred.astype(np.float64), lengths[:, None, :])
             pred_ref = pred.astype(np.float64)
@@ -263,11 +291,17 @@ def _liex(exp: Experiment) -> ForecastData:
         }
 
     weights = None
+    median_lengths = np.nanmedian(np.stack([estimate_bone_lengths(p, parents) for p in train_pos]), axis=0)
+    extra: dict[str, Any] = {}
+    if kind == "canonical":
+        extra["window_transform"] = _relative_yaw
+        extra["mirror_signs"] = P.canonical_mirror_signs(n_joints).astype(np.float32)
+        unit = float(np.mean(median_lengths[1:]))
+        extra["positions_torch"] = _CanonicalDecoder(median_lengths[1:] / unit)
     if kind in ("lie", "transport"):
         # the paper's "linearized Lie" idea: a bone's rotation moves every joint below it, so an error in
         # it costs in proportion to the chain it carries (the reference computes such weights too)
-        lengths = np.nanmedian(np.stack([estimate_bone_lengths(p, parents) for p in train_pos]), axis=0)
-        carried = np.cumsum(lengths[1:][::-1])[::-1]  # bone k carries bones k .. J-1
+        carried = np.cumsum(median_lengths[1:][::-1])[::-1]  # bone k carries bones k .. J-1
         per_dim = 3 if kind == "lie" else 2
         weights = np.repeat(carried / carried.max(), per_dim).astype(np.float32)
     return ForecastData(
@@ -280,7 +314,30 @@ def _liex(exp: Experiment) -> ForecastData:
         features={"kind": f"liex_{kind}", "species": species},
         skeleton_toml=skeleton.to_toml(),
         loss_weights=weights,
+        **extra,
     )
+
+
+def _relative_yaw(windows: np.ndarray, t_in: int) -> np.ndarray:
+    """Canonical windows cut from sequences with the absolute yaw: make the yaw relative to frame ``t_in - 1``."""
+    out = np.array(windows, copy=True)
+    out[..., 0] -= out[..., t_in - 1 : t_in, 0]
+    return out
+
+
+class _CanonicalDecoder:
+    """Canonical features -> positions (torch) with fixed bone lengths in units of their mean (picklable)."""
+
+    def __init__(self, lengths: np.ndarray) -> None:
+        self.lengths = np.asarray(lengths, dtype=np.float64)
+
+    def __call__(self, features):
+        import torch
+
+        from labpipe.protocols.liex import canonical_to_positions_torch
+
+        lengths = torch.as_tensor(self.lengths, dtype=features.dtype, device=features.device)
+        return canonical_to_positions_torch(features, lengths)
 
 
 def _session_files(exp: Experiment, key: str) -> list[Path]:

@@ -13,8 +13,9 @@ Schema (documented with examples in ``docs/experiments.md``)::
     root = "../../shared/data" # folder of the data, relative to this file
     actions = ["walking"]      # h36m: training actions (default: all 15)
     test_actions = ["walking", "eating", "smoking"]
-    features = "lie"           # lie | xyz (the XYZ baseline's raw coordinates)
-    validation_fraction = 0.1  # tail of each training sequence held out
+    features = "lie"           # liex: lie | transport | canonical | xyz (the XYZ baseline's raw coordinates)
+    validation_fraction = 0.1  # of each training sequence held out for validation
+    validation = "blocks"      # interleaved held-out blocks, or "tail"
     # sessions: train = ["a.h5"], test = ["c.h5"] (validation comes from train)
 
     [windows]
@@ -28,6 +29,7 @@ Schema (documented with examples in ``docs/experiments.md``)::
 
     [training]
     loss = "l2"                # l2 | l1 | linearized (l2 weighted by the chain each dim moves; liex)
+                               # | position (mean joint distance after FK; liex canonical features)
     lr = 0.001
     batch_size = 16
     iterations_per_epoch = 500
@@ -36,9 +38,10 @@ Schema (documented with examples in ``docs/experiments.md``)::
     patience = 10              # stop after this many epochs without improvement
     clip_norm = 5.0            # gradient clipping, applied (the reference computes it and drops it)
     weight_decay = 0.0         # decoupled weight decay (AdamW); 0 is plain Adam
+    augment_mirror = false     # mirror half of each batch left-right (liex canonical features)
 
-Validation windows always come from the training subjects (a held-out
-tail of each training sequence), never from the test subject: the
+Validation windows always come from the training subjects (held-out
+blocks or the tail of each training sequence), never from the test subject: the
 reference early-stops on its test set, labpipe does not.
 """
 
@@ -52,7 +55,7 @@ from labpipe.errors import InputError
 from labpipe.tomlfile import load_toml
 
 PROTOCOLS = ("liex", "h36m", "sessions")
-LOSSES = ("l2", "l1", "linearized")
+LOSSES = ("l2", "l1", "linearized", "position")
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,7 @@ class Training:
     patience: int = 10
     clip_norm: float = 5.0
     weight_decay: float = 0.0
+    augment_mirror: bool = False
 
 
 @dataclass(frozen=True)

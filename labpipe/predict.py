@@ -13,6 +13,22 @@ How sessions map to model features is the bundle's ``features`` entry:
     the reference's preprocessing and Lie rotation vectors (body-centred);
     predicted postures are placed at the last observed root position (the
     model does not forecast translation).
+``liex_transport``
+    as ``liex_lie`` with the bones' transport-frame rotations
+    (:func:`labpipe.protocols.liex.transport_features`).
+``liex_canonical``
+    heading-canonical features (:func:`labpipe.protocols.liex.canonical_features`).
+    Per frame (cacheable by a live loop, each from its own frame only):
+    :func:`~labpipe.protocols.liex.canonical_frame_features` of the
+    smoothed, root-centred frame: the first bone's yaw (wrapped), pitch,
+    and the body's transport rotations in its heading frame. The one
+    window-relative step: unwrap the yaw along time (each step the shorter
+    way round; a live loop keeps the previous frame's unwrapped yaw and adds
+    the wrapped difference) and subtract the window's last observed yaw
+    from the window's yaw column, i.e. ``window[:, 0] -= window[-1, 0]``
+    (microseconds for 50 frames). Decoding adds that yaw back
+    (:func:`~labpipe.protocols.liex.canonical_to_positions`) and places
+    the poses at the last observed root, as ``liex_lie``.
 ``session_lie``
     root displacements and bone rotations of the fitted session
     (:mod:`labpipe.features`); predicted poses travel from the last observed
@@ -87,7 +103,7 @@ def encode_session(bundle: Bundle, session: Session, source: str) -> tuple[np.nd
         stats = NormStats.from_dict(bundle.features["norm"])
         raw = session.extras["expmap"][::step]  # (T', I, 99)
         return stats.normalize(raw).astype(np.float32), {"stats": stats}
-    if kind in ("liex_lie", "liex_transport"):
+    if kind in ("liex_lie", "liex_transport", "liex_canonical"):
         from labpipe.protocols import liex as P
 
         species = bundle.features["species"]
@@ -95,9 +111,15 @@ def encode_session(bundle: Bundle, session: Session, source: str) -> tuple[np.nd
         if session.n_dims != 3:
             raise LabpipeError(f"{source}: the model needs 3-D keypoints")
         per = [_smooth_edge_padded(kp[:, i], species) for i in range(session.n_individuals)]
-        encode = P.rotation_features if kind == "liex_lie" else P.transport_features
+        if kind == "liex_canonical":  # unwrapped absolute yaw here; made window-relative in predict_session
+            encode = lambda x: P.canonical_features(x, reference=None)  # noqa: E731
+        else:
+            encode = P.rotation_features if kind == "liex_lie" else P.transport_features
         feats = np.stack([encode(p - p[:, :1]) for p in per], axis=1)
-        return feats.astype(np.float32), {"positions": np.stack(per, axis=1)}
+        ctx = {"positions": np.stack(per, axis=1)}
+        if kind == "liex_canonical":
+            ctx["yaw"] = feats[..., 0].copy()  # (T', I) float64: large unwrapped angles keep their precision
+        return feats.astype(np.float32), ctx
     if kind == "session_lie":
         from labpipe.features import LieFeatures
         from labpipe.fit import fit_session
@@ -140,8 +162,12 @@ def decode(bundle: Bundle, feats: np.ndarray, ctx: dict, last: np.ndarray, sessi
 
     pos = ctx["positions"]  # (T', I, J, 3) preprocessed
     lengths = estimate_bone_lengths(pos, session.skeleton.parents, time_axis=0)  # (I, J)
-    to_positions = P.features_to_positions if kind == "liex_lie" else P.transport_to_positions
-    body = to_positions(feats.astype(np.float64), lengths[None, None])
+    if kind == "liex_canonical":
+        heading = ctx["yaw"][last][:, None, :]  # (N, 1, I): the last observed frame's unwrapped yaw
+        body = P.canonical_to_positions(feats.astype(np.float64), lengths[None, None], heading)
+    else:
+        to_positions = P.features_to_positions if kind == "liex_lie" else P.transport_to_positions
+        body = to_positions(feats.astype(np.float64), lengths[None, None])
     root = pos[last][:, None, :, :1, :]  # (N, 1, I, 1, 3)
     return body + root
 
@@ -161,6 +187,9 @@ def predict_session(bundle: Bundle, session: Session, horizon_ms: float, source:
     # (N, I, t_in, D) windows, built as a strided view: no copy per frame
     view = np.lib.stride_tricks.sliding_window_view(feats, t_in, axis=0)  # (N, I, D, t_in)
     windows = np.ascontiguousarray(np.moveaxis(view, -1, 2)).reshape(-1, t_in, d)
+    if bundle.features.get("kind") == "liex_canonical":  # window-relative yaw (module docstring)
+        yaw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(ctx["yaw"], t_in, axis=0), -1, 2)  # (N, I, t_in)
+        windows[..., 0] = (yaw - yaw[..., -1:]).reshape(-1, t_in)
     out = []
     with torch.no_grad():
         for lo in range(0, len(windows), batch):

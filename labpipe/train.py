@@ -8,6 +8,14 @@ The loop (``train``):
   ``output`` frames from the ``input`` observed ones (the model feeds back
   its own predictions, as in evaluation), and steps Adam on the loss in
   model space, with gradient clipping actually applied;
+* protocols whose features are window-relative (``ForecastData.window_transform``,
+  the Lie-X ``canonical`` features) make every drawn window relative to its
+  last observed frame; ``augment_mirror = true`` mirrors a random half of
+  each batch left-right (``ForecastData.mirror_signs``);
+* ``loss = "position"`` is the mean per-joint Euclidean distance of the
+  forward kinematics of prediction and truth (``ForecastData.positions_torch``,
+  in units of the mean bone length), so the training loss and the early
+  stopping both measure what the benchmark measures;
 * after each epoch the loss on a fixed set of validation windows (drawn
   once, with the experiment's seed, from the held-out tails of the training
   sequences) decides the best epoch and early stopping;
@@ -83,7 +91,14 @@ def sample_windows(
     return out
 
 
-def _loss(kind: str, pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+def _loss(kind: str, pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None,
+          positions: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+    if kind == "position":
+        if positions is None:
+            raise LabpipeError("loss 'position' needs a differentiable decoder to positions, which these features lack "
+                               "(the Lie-X 'canonical' features have one)")
+        d = positions(pred) - positions(target)  # (B, T, J, 3)
+        return torch.sqrt((d * d).sum(-1) + 1e-8).mean()
     diff = pred - target
     if kind == "l1":
         return diff.abs().mean()
@@ -118,8 +133,14 @@ def train(
     cfg = exp.training
     val_rng = np.random.default_rng(exp.seed + 1)
     val_seqs = data.validation or data.train
-    val_windows = torch.from_numpy(sample_windows(val_seqs, t_in + t_out, cfg.validation_windows, val_rng)).to(dev)
+    prepare = data.window_transform or (lambda w, _t: w)
+    val_np = prepare(sample_windows(val_seqs, t_in + t_out, cfg.validation_windows, val_rng), t_in)
+    val_windows = torch.from_numpy(np.ascontiguousarray(val_np, dtype=np.float32)).to(dev)
     loss_w = None if data.loss_weights is None else torch.as_tensor(data.loss_weights, device=dev)
+    to_pos = data.positions_torch
+    if cfg.augment_mirror and data.mirror_signs is None:
+        raise LabpipeError("augment_mirror needs mirror signs, which these features do not define")
+    mirror = None if not cfg.augment_mirror else torch.as_tensor(data.mirror_signs, dtype=torch.float32, device=dev)
     opt = (torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay) if cfg.weight_decay > 0
            else torch.optim.Adam(model.parameters(), lr=cfg.lr))
     rng = np.random.default_rng(exp.seed)
@@ -146,9 +167,13 @@ def train(
         model.train()
         running = 0.0
         for it in range(cfg.iterations_per_epoch):
-            batch = torch.from_numpy(sample_windows(data.train, t_in + t_out, cfg.batch_size, rng)).to(dev)
+            drawn = prepare(sample_windows(data.train, t_in + t_out, cfg.batch_size, rng), t_in)
+            batch = torch.from_numpy(np.ascontiguousarray(drawn, dtype=np.float32)).to(dev)
+            if mirror is not None:
+                flip = torch.from_numpy(rng.random(cfg.batch_size) < 0.5).to(dev)
+                batch = torch.where(flip[:, None, None], batch * mirror, batch)
             pred = model(batch[:, :t_in], t_out)
-            loss = _loss(cfg.loss, pred, batch[:, t_in:], loss_w)
+            loss = _loss(cfg.loss, pred, batch[:, t_in:], loss_w, to_pos)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
@@ -157,7 +182,7 @@ def train(
             n_windows += cfg.batch_size
             if progress is not None:
                 progress(epoch, it + 1, cfg.iterations_per_epoch, running, curve[-1]["validation"] if curve else None)
-        val = validation_loss(model, val_windows, t_in, cfg.loss, weights=loss_w)
+        val = validation_loss(model, val_windows, t_in, cfg.loss, weights=loss_w, positions=to_pos)
         curve.append({"epoch": epoch, "train": running, "validation": val})
         if val < best:
             best, best_epoch = val, epoch
@@ -174,14 +199,15 @@ def train(
 
 @torch.no_grad()
 def validation_loss(model: torch.nn.Module, windows: torch.Tensor, t_in: int, loss: str, batch: int = 256,
-                    weights: torch.Tensor | None = None) -> float:
+                    weights: torch.Tensor | None = None,
+                    positions: Callable[[torch.Tensor], torch.Tensor] | None = None) -> float:
     """Mean loss of ``model`` on fixed windows (eval mode, no dropout)."""
     model.eval()
     t_out = windows.shape[1] - t_in
     total = 0.0
     for lo in range(0, len(windows), batch):
         w = windows[lo : lo + batch]
-        total += float(_loss(loss, model(w[:, :t_in], t_out), w[:, t_in:], weights)) * len(w)
+        total += float(_loss(loss, model(w[:, :t_in], t_out), w[:, t_in:], weights, positions)) * len(w)
     return total / len(windows)
 
 

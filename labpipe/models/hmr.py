@@ -182,6 +182,10 @@ class HMR(Forecaster):
     local_gate_softmax : bool
         Also softmax-normalise the five cell-mixing local gates across the
         five (default False: independent sigmoids, as in the paper).
+    output_init : {"uniform", "zero"}
+        Output layer ``W_o, b_o`` initialised ``U(-0.04, 0.04)`` (reference,
+        default) or to zero: the untrained model is then exactly
+        zero-velocity and gradients still reach every weight (through ``W_o``).
 
     Notes
     -----
@@ -203,6 +207,7 @@ class HMR(Forecaster):
         decoder_layers: int = 2,
         softmax_input: str = "gate",
         local_gate_softmax: bool = False,
+        output_init: str = "uniform",
     ) -> None:
         super().__init__(input_size)
         hidden_size, recurrent_steps = int(hidden_size), int(recurrent_steps)
@@ -218,6 +223,8 @@ class HMR(Forecaster):
             raise ValueError(f"decoder_layers must be >= 1, got {decoder_layers}")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+        if output_init not in ("uniform", "zero"):
+            raise ValueError(f"output_init must be 'uniform' or 'zero', got {output_init!r}")
         if softmax_input not in ("gate", "logit"):
             raise ValueError(f"softmax_input must be 'gate' or 'logit', got {softmax_input!r}")
         self.config.update(
@@ -228,7 +235,9 @@ class HMR(Forecaster):
             decoder_layers=decoder_layers,
             softmax_input=str(softmax_input),
             local_gate_softmax=bool(local_gate_softmax),
+            output_init=str(output_init),
         )
+        self.output_init = output_init
         self.hidden_size = hidden_size
         self.recurrent_steps = recurrent_steps
         self.context_window = context_window
@@ -257,7 +266,8 @@ class HMR(Forecaster):
 
         Embedding and output layer ``U(-0.04, 0.04)`` as in the reference
         (the small output layer makes the untrained residual decoder start
-        close to a zero-velocity forecast); gate weights and biases
+        close to a zero-velocity forecast; ``output_init="zero"`` zeroes it,
+        so that training starts from exactly zero-velocity); gate weights and biases
         ``U(-1/sqrt(H), 1/sqrt(H))``, the usual LSTM scale.
         """
         bound = 1.0 / math.sqrt(self.hidden_size)
@@ -271,6 +281,9 @@ class HMR(Forecaster):
             nn.init.uniform_(lin.bias, -0.04, 0.04)
         for cell in self.decoder:
             cell.reset_parameters()
+        if self.output_init == "zero":
+            nn.init.zeros_(self.out.weight)
+            nn.init.zeros_(self.out.bias)
 
     def _softmax_in(self, pre: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(pre) if self.softmax_input == "gate" else pre

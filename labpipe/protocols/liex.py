@@ -95,6 +95,15 @@ __all__ = [
     "train_tracks",
     "missing_subjects",
     "reference_error",
+    "transport_features",
+    "transport_to_positions",
+    "heading_pitch",
+    "body_frames",
+    "canonical_frame_features",
+    "canonical_features",
+    "canonical_to_positions",
+    "canonical_to_positions_torch",
+    "canonical_mirror_signs",
 ]
 
 Species = Literal["fish", "mouse"]
@@ -487,3 +496,171 @@ def transport_to_positions(features: ArrayLike, bone_lengths: ArrayLike) -> NDAr
     w = np.zeros(f.shape[:-1] + (nb, 3))
     w[..., 1:3] = f.reshape(f.shape[:-1] + (nb, 2))
     return features_to_positions(w.reshape(f.shape[:-1] + (3 * nb,)), bone_lengths)
+
+
+# --------------------------------------------------------------------------
+# Heading-canonical features
+# --------------------------------------------------------------------------
+#
+# The reference's vector and the transport features both carry the global
+# heading in the first bone's rotation relative to the *world* x-axis. The
+# Lie-X fish turns continuously (its first bone turns by a median 2.6 rad
+# within a 60-frame training window; 21 % of the test frames point within
+# 25 degrees of -x, where the minimal rotation from +x is singular), so that
+# rotation wraps and jumps, and an error in it swings the whole body. The
+# canonical features instead describe each frame in its own heading frame
+# and carry the heading as an unwrapped yaw angle, taken relative to one
+# frame of the window (the last observed one) by a subtraction.
+
+
+def heading_pitch(positions: ArrayLike) -> NDArray[np.float64]:
+    """Yaw and pitch of the first bone, (..., J, 3) -> (..., 2), radians.
+
+    With ``d`` the first bone (joint 0 -> 1): yaw ``psi = atan2(d_y, d_x)``
+    in (-pi, pi], pitch ``theta = atan2(d_z, |d_xy|)`` in [-pi/2, pi/2]
+    (z is the tracker's depth axis, about vertical for these overhead
+    recordings).
+    """
+    x = np.asarray(positions, dtype=np.float64)
+    d = x[..., 1, :] - x[..., 0, :]
+    psi = np.arctan2(d[..., 1], d[..., 0])
+    theta = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
+    return np.stack([psi, theta], axis=-1)
+
+
+def body_frames(psi: ArrayLike, theta: ArrayLike) -> NDArray[np.float64]:
+    """The heading frames ``B = Rz(psi) Ry(-theta)``, (...,) -> (..., 3, 3).
+
+    Columns: the first bone's direction, the horizontal axis to its left,
+    and their cross product; no roll about the bone.
+    """
+    psi = np.asarray(psi, dtype=np.float64)
+    theta = np.asarray(theta, dtype=np.float64)
+    cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
+    zero = np.zeros_like(cp + ct)
+    return np.stack(
+        [
+            np.stack([cp * ct + zero, -sp + zero, -cp * st + zero], -1),
+            np.stack([sp * ct + zero, cp + zero, -sp * st + zero], -1),
+            np.stack([st + zero, zero, ct + zero], -1),
+        ],
+        -2,
+    )
+
+
+def canonical_frame_features(positions: ArrayLike) -> NDArray[np.float64]:
+    """Per-frame heading-canonical features, (..., J, 3) -> (..., 2 (J - 1)); one frame at a time.
+
+    ``[psi, theta, s]``: the first bone's yaw (wrapped to (-pi, pi]) and
+    pitch (:func:`heading_pitch`), then ``s``, the :func:`transport_features`
+    of bones ``1 .. J-2`` (2 numbers each) of the frame rotated into its
+    own heading frame (``B^T x``, :func:`body_frames`), in which the first
+    bone lies on +x and its own transport rotation is 0 (dropped). ``s``
+    does not change when the animal turns about the vertical axis.
+
+    Each frame needs only itself, so a live loop can cache these per frame;
+    :func:`canonical_features` then unwraps the yaw over a window and makes
+    it relative to one frame (a cumulative sum and a subtraction).
+    """
+    x = np.asarray(positions, dtype=np.float64)
+    x = x - x[..., :1, :]
+    hp = heading_pitch(x)
+    b = body_frames(hp[..., 0], hp[..., 1])
+    body = np.einsum("...ij,...ki->...kj", b, x)  # B^T x_k
+    shape = transport_features(body)[..., 2:]
+    return np.concatenate([hp, shape], axis=-1)
+
+
+def canonical_features(positions: ArrayLike, reference: int | None = -1) -> NDArray[np.float64]:
+    """Heading-canonical features of windows, (..., T, J, 3) -> (..., T, 2 (J - 1)).
+
+    :func:`canonical_frame_features` of every frame, with the yaw unwrapped
+    along the time axis (each step taken as the shorter way round) and, for
+    an integer ``reference``, made relative to that frame's yaw, so that
+    the reference frame has yaw 0 and the heading varies smoothly through
+    any number of turns. ``reference=None`` keeps the unwrapped absolute
+    yaw (continuous from the first frame's wrapped value), e.g. for whole
+    training sequences from which windows are cut later and made relative
+    by subtracting their reference frame's yaw.
+    """
+    f = canonical_frame_features(positions)
+    if f.ndim < 2:
+        raise ValueError(f"expected (..., T, J, 3) positions, got shape {np.shape(positions)}")
+    f[..., 0] = np.unwrap(f[..., 0], axis=-1)
+    if reference is not None:
+        f[..., 0] -= f[..., reference : (reference + 1) or None, 0]
+    return f
+
+
+def canonical_to_positions(features: ArrayLike, bone_lengths: ArrayLike, heading: ArrayLike = 0.0) -> NDArray[np.float64]:
+    """Positions of canonical features, (..., 2 (J - 1)) -> (..., J, 3), root at the origin.
+
+    ``heading`` (broadcastable to ``features.shape[:-1]``) is added to the
+    yaw: the reference frame's yaw for window-relative features, 0 to stay
+    in the window's canonical frame. ``bone_lengths`` as in
+    :func:`features_to_positions`.
+    """
+    f = np.asarray(features, dtype=np.float64)
+    psi = f[..., 0] + np.asarray(heading, dtype=np.float64)
+    body_f = np.concatenate([np.zeros(f.shape[:-1] + (2,)), f[..., 2:]], axis=-1)
+    body = transport_to_positions(body_f, bone_lengths)
+    b = body_frames(psi, f[..., 1])
+    return np.einsum("...ij,...kj->...ki", b, body)
+
+
+def canonical_mirror_signs(n_joints: int) -> NDArray[np.float64]:
+    """Signs that mirror canonical features left-right, (2 (J - 1),).
+
+    Reflecting the world through a vertical plane (y -> -y) negates the
+    yaw, keeps the pitch, and in the heading frame reflects y, which keeps
+    each transport rotation's y component and negates its z component.
+    """
+    signs = np.ones(2 * (n_joints - 1))
+    signs[0] = -1.0
+    signs[3::2] = -1.0
+    return signs
+
+
+def canonical_to_positions_torch(features, bone_lengths):
+    """Differentiable :func:`canonical_to_positions` (heading 0) in torch.
+
+    Parameters
+    ----------
+    features : Tensor (..., 2 (J - 1))
+    bone_lengths : Tensor (J - 1,) or broadcastable to (..., J - 1)
+        Length of bone ``k -> k+1``.
+
+    Returns
+    -------
+    Tensor (..., J, 3), joint 0 at the origin.
+    """
+    import torch
+
+    from labpipe.lie_torch import so3_exp
+
+    nb = features.shape[-1] // 2
+    psi, theta = features[..., 0], features[..., 1]
+    cp, sp, ct, st = torch.cos(psi), torch.sin(psi), torch.cos(theta), torch.sin(theta)
+    zero = torch.zeros_like(cp)
+    b = torch.stack(
+        [
+            torch.stack([cp * ct, -sp, -cp * st], -1),
+            torch.stack([sp * ct, cp, -sp * st], -1),
+            torch.stack([st, zero, ct], -1),
+        ],
+        -2,
+    )  # (..., 3, 3)
+    lengths = torch.as_tensor(bone_lengths, dtype=features.dtype, device=features.device)
+    lengths = lengths.expand(features.shape[:-1] + (nb,))
+    w = features[..., 2:].reshape(features.shape[:-1] + (nb - 1, 2))
+    w = torch.cat([torch.zeros_like(w[..., :1]), w], dim=-1)  # (..., nb - 1, 3): x component 0
+    rel = so3_exp(w)  # (..., nb - 1, 3, 3)
+    rot = b
+    joints = [torch.zeros_like(b[..., 0])]
+    pos = joints[0] + lengths[..., 0:1] * rot[..., :, 0]
+    joints.append(pos)
+    for k in range(1, nb):  # loop over bones (J - 1 <= 20), all frames at once
+        rot = rot @ rel[..., k - 1, :, :]
+        pos = pos + lengths[..., k : k + 1] * rot[..., :, 0]
+        joints.append(pos)
+    return torch.stack(joints, dim=-2)
