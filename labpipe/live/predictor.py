@@ -282,6 +282,7 @@ class ModelForecaster:
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.feats: Ring | None = None
+        self.last_features: NDArray[np.float32] | None = None
         self.complete = _CompleteCounter()
 
     def push(self, pose: NDArray[np.float64]) -> None:
@@ -299,7 +300,8 @@ class ModelForecaster:
         window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(self.feats.window(), 0, 1)))  # (I, T, F)
         with torch.inference_mode():
             pred = self.model(window, self.horizon).numpy()  # (I, H, F)
-        return self.codec.decode(np.swapaxes(pred, 0, 1).astype(np.float64))
+        self.last_features = np.swapaxes(pred, 0, 1)  # (H, I, F), the model's own outputs
+        return self.codec.decode(self.last_features.astype(np.float64))
 
     def reset(self) -> None:
         self.codec.reset()

@@ -1,0 +1,123 @@
+"""Live forecasters: one pose at a time gives what the offline predictor gives over the session."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from labpipe.bundle import Bundle
+from labpipe.demo import sample_path
+from labpipe.errors import LabpipeError
+from labpipe.io.registry import read
+from labpipe.live.predictor import KalmanForecaster, ModelForecaster, ObservedForecaster, Ring
+from labpipe.models import build_model
+from labpipe.models.baselines import KalmanCA
+from labpipe.predict import encode_session
+from labpipe.skeleton import load_skeleton
+
+
+def tiny_bundle(kind: str, species: str = "mouse", t_in: int = 12) -> Bundle:
+    skel = load_skeleton(f"liex-{species}")
+    per = 2 if kind == "liex_transport" else 3
+    torch.manual_seed(0)
+    model = build_model("hmr", input_size=per * (skel.n_joints - 1), hidden_size=8)
+    return Bundle(kind="hmr", model_config=model.config, features={"kind": kind, "species": species},
+                  skeleton_toml=skel.to_toml(), experiment={"windows": {"input": t_in}}, fps=25.0,
+                  state_dict=model.state_dict())
+
+
+@pytest.fixture(scope="module")
+def mouse():
+    return read(sample_path("liex_mouse_S2.txt"), format="liex", skeleton="liex-mouse")
+
+
+@pytest.fixture(scope="module")
+def fish():
+    return read(sample_path("liex_fish_S6_first600.txt"), format="liex", skeleton="liex-fish")
+
+
+def test_ring_window_is_last_rows_in_order():
+    r = Ring(3, (2,))
+    for k in range(7):
+        r.push(np.array([k, -k]))
+    np.testing.assert_array_equal(r.window()[:, 0], [4, 5, 6])
+    np.testing.assert_array_equal(r.last(2)[:, 0], [5, 6])
+    assert r.full and r.count == 7
+
+
+@pytest.mark.parametrize("kind", ["liex_transport", "liex_lie"])
+@pytest.mark.parametrize("species", ["mouse", "fish"])
+def test_streaming_features_and_forecasts_equal_offline(kind, species, mouse, fish):
+    session = mouse if species == "mouse" else fish
+    bundle = tiny_bundle(kind, species)
+    feats, _ = encode_session(bundle, session, "s")  # (T, I, F), the offline path
+    live = ModelForecaster(bundle, session.skeleton, horizon_ms=200)
+    model = bundle.build()
+    for t in range(40):
+        live.push(session.keypoints[t])
+        np.testing.assert_allclose(live.feats.last()[0], feats[t], atol=2e-5)
+        fc = live.forecast()
+        if t < 11:
+            assert fc is None
+            continue
+        with torch.no_grad():
+            ref = model(torch.from_numpy(np.ascontiguousarray(feats[t - 11 : t + 1].swapaxes(0, 1))), 5).numpy()
+        np.testing.assert_allclose(live.last_features, ref.swapaxes(0, 1), atol=1e-4)
+        assert fc.shape == (5, 1, session.n_joints, 3) and np.isfinite(fc).all()
+
+
+def test_decoded_forecast_keeps_bone_lengths_and_root(mouse):
+    bundle = tiny_bundle("liex_transport")
+    live = ModelForecaster(bundle, mouse.skeleton, horizon_ms=400)
+    for t in range(30):
+        live.push(mouse.keypoints[t])
+    fc = live.forecast()  # (10, 1, J, 3)
+    bones = np.linalg.norm(np.diff(fc, axis=2), axis=-1)  # chain: bone k joins joints k and k+1
+    observed = np.linalg.norm(np.diff(mouse.keypoints[18:30], axis=2), axis=-1)
+    np.testing.assert_allclose(bones, np.broadcast_to(np.median(observed, axis=0), bones.shape), rtol=1e-9)
+    np.testing.assert_allclose(fc[:, 0, 0], np.broadcast_to(mouse.keypoints[29, 0, 0], (10, 3)))
+
+
+def test_missing_joint_withholds_forecast_for_a_window(mouse):
+    live = ModelForecaster(tiny_bundle("liex_transport"), mouse.skeleton, horizon_ms=200)
+    for t in range(20):
+        live.push(mouse.keypoints[t])
+    assert live.forecast() is not None
+    pose = mouse.keypoints[20].copy()
+    pose[0, 3] = np.nan
+    live.push(pose)
+    for t in range(21, 32):  # 11 complete frames: the 12-frame window still holds the gap
+        assert live.forecast() is None
+        live.push(mouse.keypoints[t])
+    assert live.forecast() is None
+    live.push(mouse.keypoints[32])
+    assert live.forecast() is not None
+
+
+def test_other_skeleton_and_h36m_models_refused(mouse, fish):
+    with pytest.raises(LabpipeError, match="not the one the model was trained on"):
+        ModelForecaster(tiny_bundle("liex_transport", "mouse"), fish.skeleton, 200)
+    b = tiny_bundle("liex_transport")
+    b.features = {"kind": "h36m_expmap"}
+    with pytest.raises(LabpipeError, match="exponential maps"):
+        ModelForecaster(b, mouse.skeleton, 200)
+
+
+def test_kalman_forecaster_equals_kalmanca_on_the_window(mouse):
+    live = KalmanForecaster(fps=25.0, horizon_ms=200, window=20, process_noise=1e-2, measurement_noise=1.0)
+    for t in range(25):
+        live.push(mouse.keypoints[t])
+    fc = live.forecast()
+    win = mouse.keypoints[5:25].reshape(1, 20, -1)
+    ref = KalmanCA(win.shape[-1], process_noise=1e-2, measurement_noise=1.0)(torch.from_numpy(win), 5).numpy()
+    np.testing.assert_allclose(fc.reshape(5, -1), ref[0], rtol=1e-9, atol=1e-9)
+
+
+def test_observed_forecaster_repeats_the_pose(mouse):
+    live = ObservedForecaster(25.0, 120)
+    assert live.forecast() is None
+    live.push(mouse.keypoints[3])
+    fc = live.forecast()
+    assert fc.shape == (3,) + mouse.keypoints[3].shape
+    np.testing.assert_array_equal(fc[2], mouse.keypoints[3])
