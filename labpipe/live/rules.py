@@ -126,8 +126,12 @@ class PolygonRegion:
     vertices: Array
     axes: str = "xy"
     axis_index: tuple[int, ...] = field(init=False)
-    _a: Array = field(init=False, repr=False)
-    _e: Array = field(init=False, repr=False)
+    # per edge k, from vertex k to vertex k + 1: start (x1, y1), end y2, direction (ex, ey)
+    _x1: Array = field(init=False, repr=False)
+    _y1: Array = field(init=False, repr=False)
+    _y2: Array = field(init=False, repr=False)
+    _ex: Array = field(init=False, repr=False)
+    _ey: Array = field(init=False, repr=False)
     _inv_len2: Array = field(init=False, repr=False)
     _dxdy: Array = field(init=False, repr=False)
 
@@ -145,7 +149,9 @@ class PolygonRegion:
             inv_len2 = np.where(len2 > 0, 1.0 / len2, 0.0)
             # x of an edge per unit of y; 0 for horizontal edges, which never cross a horizontal ray
             dxdy = np.where(e[:, 1] != 0, e[:, 0] / e[:, 1], 0.0)
-        for name, arr in (("vertices", v), ("_a", v), ("_e", e), ("_inv_len2", inv_len2), ("_dxdy", dxdy)):
+        arrays = {"vertices": v, "_x1": v[:, 0].copy(), "_y1": v[:, 1].copy(), "_y2": np.roll(v[:, 1], -1),
+                  "_ex": e[:, 0].copy(), "_ey": e[:, 1].copy(), "_inv_len2": inv_len2, "_dxdy": dxdy}
+        for name, arr in arrays.items():
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
 
@@ -157,18 +163,17 @@ class PolygonRegion:
         """``(..., 2) -> (...)``: strictly inside by the crossing test (False for NaN)."""
         x = points[..., 0, None]
         y = points[..., 1, None]
-        y1 = self._a[:, 1]
-        y2 = y1 + self._e[:, 1]
-        crosses = ((y1 > y) != (y2 > y)) & (x < self._a[:, 0] + (y - y1) * self._dxdy)
+        crosses = ((self._y1 > y) != (self._y2 > y)) & (x < self._x1 + (y - self._y1) * self._dxdy)
         return (np.count_nonzero(crosses, axis=-1) % 2) == 1
 
     def distance(self, points: Array) -> Array:
         """``(..., 2) -> (...)``: distance to the nearest edge, session units (NaN for NaN)."""
-        ax = points[..., 0, None] - self._a[:, 0]
-        ay = points[..., 1, None] - self._a[:, 1]
-        t = np.clip((ax * self._e[:, 0] + ay * self._e[:, 1]) * self._inv_len2, 0.0, 1.0)
-        dx = ax - t * self._e[:, 0]
-        dy = ay - t * self._e[:, 1]
+        ax = points[..., 0, None] - self._x1
+        ay = points[..., 1, None] - self._y1
+        # nearest point of each edge: its start plus t in [0, 1] times its direction
+        t = np.minimum(np.maximum((ax * self._ex + ay * self._ey) * self._inv_len2, 0.0), 1.0)
+        dx = ax - t * self._ex
+        dy = ay - t * self._ey
         return np.sqrt(np.min(dx * dx + dy * dy, axis=-1))
 
 
@@ -493,6 +498,14 @@ class Firing:
 # A bound condition maps the pose at the lead P (..., J, D) and the velocity
 # V (..., J, D) of one individual to the flags (on, clear), each (...).
 
+def _axis_selector(axis_index: tuple[int, ...]) -> slice | list[int]:
+    """A slice where the axes are consecutive and increasing (much cheaper than a list index)."""
+    a = axis_index
+    if all(b - c == 1 for b, c in zip(a[1:], a[:-1])):
+        return slice(a[0], a[-1] + 1)
+    return list(a)
+
+
 @dataclass(frozen=True, eq=False)
 class _RegionLeaf:
     joint: int
@@ -500,13 +513,27 @@ class _RegionLeaf:
     inside: bool
     hysteresis: float
     needs_velocity = False
+    axes: slice | list[int] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "axes", _axis_selector(self.region.axis_index))
 
     def flags(self, pos: Array, vel: Array | None) -> Flags:
-        pts = pos[..., self.joint, list(self.region.axis_index)]
-        finite = np.isfinite(pts).all(axis=-1)
-        ins = self.region.inside(pts)
+        pts = pos[..., self.joint, self.axes]
+        ins = self.region.inside(pts)          # False for a missing point
+        if self.inside and self.hysteresis > 0:
+            out = ~ins
+            if isinstance(out, np.bool_) and not out:
+                return ins, out                # one pose, inside: no need for the distance
+            # distance > margin is False for a missing point, so no finiteness test is needed
+            return ins, out & (self.region.distance(pts) > self.hysteresis)
+        finite = np.isfinite(pts[..., 0] + pts[..., 1])   # NaN or inf in either coordinate
+        if self.region.dims == 3:
+            finite = finite & np.isfinite(pts[..., 2])
         on, other_side = (ins, ~ins & finite) if self.inside else (~ins & finite, ins)
         if self.hysteresis > 0:
+            if isinstance(other_side, np.bool_) and not other_side:
+                return on, other_side
             return on, other_side & (self.region.distance(pts) > self.hysteresis)
         return on, other_side
 
@@ -958,6 +985,9 @@ class RuleEngine:
         self.skeleton = skeleton
         self.fps = float(fps)
         self._forecast_rules = [k for k, r in enumerate(self.rules) if r.lead_s > 0]
+        # what step() needs of each rule, looked up once rather than every frame
+        self._plan = [(k, r, r.individual, r.lead_s > 0, r.needs_velocity, r.condition.flags, r.min_frames,
+                       r.refractory_s) for k, r in enumerate(self.rules)]
         self._horizon_obj: object = None
         self._horizon: Array | None = None
         self._samplers: dict[int, _Sampler] = {}
@@ -1028,28 +1058,28 @@ class RuleEngine:
         if prev is not None and dt <= 0:
             raise LabpipeError(f"frame {frame} does not follow frame {self._prev_frame} (frames must increase)")
         fired: list[Firing] = []
-        for k, rule in enumerate(self.rules):
-            i = rule.individual
-            if rule.lead_s == 0:
+        armed, runs, last_fire = self._armed, self._run, self._last_fire
+        for k, rule, i, ahead, needs_velocity, flags, min_frames, refractory_s in self._plan:
+            if not ahead:
                 vel = None
-                if rule.needs_velocity:
+                if needs_velocity:
                     vel = (obs[i] - prev[i]) / dt if prev is not None else np.full_like(obs[i], np.nan)
-                on, clear = rule.condition.flags(obs[i], vel)
+                on, clear = flags(obs[i], vel)
             elif fc is None:
                 on = clear = False
             else:
-                pos, vel = _sample_forecast(obs[i], fc[:, i], samplers[k], rule.needs_velocity)
-                on, clear = rule.condition.flags(pos, vel)
+                pos, vel = _sample_forecast(obs[i], fc[:, i], samplers[k], needs_velocity)
+                on, clear = flags(pos, vel)
             # the state machine (mirrors fire_frames: on and clear never hold together)
-            if clear and not self._armed[k]:
-                self._armed[k] = True
-            run = self._run[k] + 1 if on else 0
-            self._run[k] = run
-            if run == rule.min_frames and self._armed[k]:
-                if not t_s - self._last_fire[k] < rule.refractory_s:
+            if clear and not armed[k]:
+                armed[k] = True
+            run = runs[k] + 1 if on else 0
+            runs[k] = run
+            if run == min_frames and armed[k]:
+                if not t_s - last_fire[k] < refractory_s:
                     fired.append(rule.firing(frame, t_s))
-                    self._last_fire[k] = t_s
-                self._armed[k] = False
+                    last_fire[k] = t_s
+                armed[k] = False
         self._prev = obs.copy()
         self._prev_frame = frame
         return fired
