@@ -51,6 +51,10 @@ from labpipe.skeleton import Skeleton
 
 Array = NDArray[np.float64]
 _EPS_S = 1e-9   # seconds: frame times are ratios, compare them with a little slack
+#: Defaults of :func:`kalman_forecast` (see there for where they come from).
+KALMAN_WINDOW = 5
+KALMAN_PROCESS_NOISE = 0.01
+KALMAN_MEASUREMENT_NOISE = 100.0
 
 __all__ = [
     "Score", "TriggerRow", "score_firings", "rule_events", "kalman_forecast", "align_prediction",
@@ -189,8 +193,9 @@ def rule_events(rules: Sequence[RuleSpec | BoundRule], skeleton: Skeleton, obser
     return out
 
 
-def kalman_forecast(observed: Array, fps: float, lead_s: float, *, window: int = 10, process_noise: float = 1.0,
-                    measurement_noise: float = 1.0, batch: int = 4096) -> tuple[Array, Array]:
+def kalman_forecast(observed: Array, fps: float, lead_s: float, *, window: int = KALMAN_WINDOW,
+                    process_noise: float = KALMAN_PROCESS_NOISE, measurement_noise: float = KALMAN_MEASUREMENT_NOISE,
+                    batch: int = 4096) -> tuple[Array, Array]:
     """Constant-acceleration Kalman extrapolation of every coordinate, for every frame.
 
     For frame ``t`` the filter (:class:`labpipe.models.baselines.KalmanCA`,
@@ -207,10 +212,13 @@ def kalman_forecast(observed: Array, fps: float, lead_s: float, *, window: int =
     lead_s
         How far ahead the forecast must reach (s).
     window
-        Observed frames per filter run (default 10: 0.4 s at 25 fps).
+        Observed frames per filter run (default 5: 0.2 s at 25 fps).
     process_noise, measurement_noise
         The filter's ``q`` ((units / frame^3)^2 * frame) and ``r`` (units^2),
-        in session units; the defaults suit mm-scale tracking at 25 fps.
+        in session units. The defaults (window 5, q 0.01, r 100) were the
+        best of a small grid (windows 5, 10, 20; q 1e-4 .. 0.1; r 10 .. 1000)
+        on Lie-X mouse S1, a training subject, for the head 200 ms ahead;
+        they suit mm-scale tracking at 25 fps. Retune for other data.
     batch
         Windows per filter call (bounds memory).
 
@@ -308,8 +316,8 @@ def compare_triggers(rules: Sequence[RuleSpec | BoundRule], skeleton: Skeleton, 
                      forecasts: Mapping[str, tuple[Array, Array]], fps: float, *,
                      individuals: Sequence[str] | None = None, window_ms: float | None = None,
                      tolerance_ms: float | None = None, latency_ms: float = 0.0, kalman: bool = True,
-                     kalman_window: int = 10, kalman_process_noise: float = 1.0,
-                     kalman_measurement_noise: float = 1.0) -> list[TriggerRow]:
+                     kalman_window: int = KALMAN_WINDOW, kalman_process_noise: float = KALMAN_PROCESS_NOISE,
+                     kalman_measurement_noise: float = KALMAN_MEASUREMENT_NOISE) -> list[TriggerRow]:
     """Score each rule on each forecaster, on the observed pose and on a Kalman extrapolation.
 
     Parameters
