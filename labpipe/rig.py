@@ -52,15 +52,29 @@ from __future__ import annotations
 
 import difflib
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Literal
 
 from labpipe.camera import Camera, load_cameras
 from labpipe.errors import InputError
 from labpipe.live.rules import (
-    AllOf, AngleCondition, AnyOf, BoundRule, BoxRegion, CircleRegion, Condition, PolygonRegion, Region,
-    RegionCondition, RuleEngine, RuleSpec, SpeedCondition, SphereRegion, bind_rules,
+    AllOf,
+    AngleCondition,
+    AnyOf,
+    BoundRule,
+    BoxRegion,
+    CircleRegion,
+    Condition,
+    PolygonRegion,
+    Region,
+    RegionCondition,
+    RuleEngine,
+    RuleSpec,
+    SpeedCondition,
+    SphereRegion,
+    bind_rules,
 )
 from labpipe.skeleton import Skeleton
 from labpipe.tomlfile import load_toml
@@ -282,7 +296,7 @@ class _Table:
             raise self.fail(f"{key} must be true or false, found {value!r}")
         return value
 
-    def sub(self, key: str, where: str) -> "_Table":
+    def sub(self, key: str, where: str) -> _Table:
         value = self.data[key]
         if not isinstance(value, dict):
             raise InputError(self.source, f"{where} must be a table, found {type(value).__name__}")

@@ -7,8 +7,17 @@ from pathlib import Path
 import pytest
 
 from labpipe.errors import InputError
-from labpipe.live.rules import AllOf, AnyOf, BoxRegion, CircleRegion, PolygonRegion, RegionCondition, RuleEngine, \
-    SpeedCondition, SphereRegion
+from labpipe.live.rules import (
+    AllOf,
+    AnyOf,
+    BoxRegion,
+    CircleRegion,
+    PolygonRegion,
+    RegionCondition,
+    RuleEngine,
+    SpeedCondition,
+    SphereRegion,
+)
 from labpipe.rig import load_rig
 from labpipe.skeleton import load_skeleton
 

@@ -9,8 +9,22 @@ import pytest
 
 from labpipe.errors import InputError, LabpipeError
 from labpipe.live.rules import (
-    AllOf, AngleCondition, AnyOf, BoxRegion, CircleRegion, PolygonRegion, RegionCondition, RuleEngine, RuleSpec,
-    SpeedCondition, SphereRegion, bind_rules, evaluate_offline, fire_frames, onset_frames, rule_flags,
+    AllOf,
+    AngleCondition,
+    AnyOf,
+    BoxRegion,
+    CircleRegion,
+    PolygonRegion,
+    RegionCondition,
+    RuleEngine,
+    RuleSpec,
+    SpeedCondition,
+    SphereRegion,
+    bind_rules,
+    evaluate_offline,
+    fire_frames,
+    onset_frames,
+    rule_flags,
 )
 from labpipe.skeleton import Joint, Skeleton
 
@@ -186,11 +200,13 @@ def test_speed_at_lead_is_a_centred_difference_of_the_forecast():
 
 
 # ------------------------------------------------------------ state machine
-def run_engine(rules, observed, forecast=None, horizon_s=None, skeleton=SK):
+def run_engine(rules, observed, forecast=None, horizon_s=None, skeleton=SK, nan_as_none=True):
+    """Firing frames of every rule, feeding the frames one by one (missing forecasts as None)."""
     eng = RuleEngine(rules, skeleton, FPS)
     fired: dict[str, list[int]] = {r.name: [] for r in eng.rules}
     for f in range(len(observed)):
-        fc = None if forecast is None or np.isnan(forecast[f]).all() else forecast[f]
+        missing = forecast is None or (nan_as_none and np.isnan(forecast[f]).all())
+        fc = None if missing else forecast[f]
         for firing in eng.step(f, f / FPS, observed[f], fc, horizon_s if fc is not None else None):
             fired[firing.rule].append(firing.frame)
     return fired
@@ -364,8 +380,11 @@ def test_streaming_equals_offline_on_random_data_with_nans(seed, quantum):
     rules = equivalence_rules()
     offline = evaluate_offline(rules, SK, FPS, obs, fc, horizon)
     streaming = run_engine(rules, obs, fc, horizon)
+    # a forecast of NaNs is the same as no forecast
+    nan_forecasts = run_engine(rules, obs, fc, horizon, nan_as_none=False)
     for r in rules:
         assert streaming[r.name] == offline[r.name].tolist(), r.name
+        assert nan_forecasts[r.name] == offline[r.name].tolist(), r.name
         assert len(offline[r.name]) > 0, r.name        # the data exercise every rule
 
 

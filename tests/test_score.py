@@ -6,12 +6,23 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import shared_file
+
 from labpipe.errors import LabpipeError
-from labpipe.live.rules import PolygonRegion, RegionCondition, RuleSpec, SpeedCondition, evaluate_offline
+from labpipe.live.rules import (
+    PolygonRegion,
+    RegionCondition,
+    RuleSpec,
+    SpeedCondition,
+    evaluate_offline,
+)
 from labpipe.live.score import (
-    align_prediction, compare_triggers, format_table, kalman_forecast, rule_events, score_firings,
+    align_prediction,
+    compare_triggers,
+    format_table,
+    kalman_forecast,
+    rule_events,
+    score_firings,
 )
 from labpipe.skeleton import Joint, Skeleton
 
@@ -116,7 +127,7 @@ def test_kalman_forecast_shape_nan_rows_and_sanity():
 
 def test_align_prediction():
     pos = np.arange(2 * 3 * 1 * 2 * 3, dtype=float).reshape(2, 3, 1, 2, 3)
-    fc, h = align_prediction(pos, np.array([4, 5]), np.array([0.04, 0.08, 0.12]), 8)
+    fc, _ = align_prediction(pos, np.array([4, 5]), np.array([0.04, 0.08, 0.12]), 8)
     assert fc.shape == (8, 3, 1, 2, 3) and np.isnan(fc[:4]).all() and np.isnan(fc[6:]).all()
     np.testing.assert_array_equal(fc[4:6], pos)
     with pytest.raises(LabpipeError, match="the session has 5"):

@@ -55,8 +55,9 @@ Both share the per-frame arithmetic, so their firings are identical.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal, Sequence, Union
+from typing import Literal, Union
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,10 +74,26 @@ ACTIONS = ("pulse", "on", "off")
 MAX_PULSE_MS = 65535
 
 __all__ = [
-    "PolygonRegion", "CircleRegion", "SphereRegion", "BoxRegion", "Region",
-    "RegionCondition", "SpeedCondition", "AngleCondition", "AllOf", "AnyOf", "Condition",
-    "RuleSpec", "BoundRule", "Firing", "RuleEngine",
-    "bind_rules", "rule_flags", "fire_frames", "evaluate_offline", "onset_frames",
+    "AllOf",
+    "AngleCondition",
+    "AnyOf",
+    "BoundRule",
+    "BoxRegion",
+    "CircleRegion",
+    "Condition",
+    "Firing",
+    "PolygonRegion",
+    "Region",
+    "RegionCondition",
+    "RuleEngine",
+    "RuleSpec",
+    "SpeedCondition",
+    "SphereRegion",
+    "bind_rules",
+    "evaluate_offline",
+    "fire_frames",
+    "onset_frames",
+    "rule_flags",
 ]
 
 
@@ -366,7 +383,7 @@ class AngleCondition:
 class AllOf:
     """Every condition holds (re-arms once any of them is clear)."""
 
-    conditions: tuple["Condition", ...]
+    conditions: tuple[Condition, ...]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "conditions", tuple(self.conditions))
@@ -378,7 +395,7 @@ class AllOf:
 class AnyOf:
     """At least one condition holds (re-arms once all of them are clear)."""
 
-    conditions: tuple["Condition", ...]
+    conditions: tuple[Condition, ...]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "conditions", tuple(self.conditions))

@@ -35,8 +35,8 @@ extrapolation (:func:`kalman_forecast`) at the same lead.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -44,7 +44,12 @@ from numpy.typing import NDArray
 
 from labpipe.errors import LabpipeError
 from labpipe.live.rules import (
-    BoundRule, RuleSpec, bind_rules, evaluate_offline, fire_frames, rule_flags,
+    BoundRule,
+    RuleSpec,
+    bind_rules,
+    evaluate_offline,
+    fire_frames,
+    rule_flags,
 )
 from labpipe.models.baselines import KalmanCA
 from labpipe.skeleton import Skeleton
@@ -57,8 +62,14 @@ KALMAN_PROCESS_NOISE = 0.01
 KALMAN_MEASUREMENT_NOISE = 100.0
 
 __all__ = [
-    "Score", "TriggerRow", "score_firings", "rule_events", "kalman_forecast", "align_prediction",
-    "compare_triggers", "format_table",
+    "Score",
+    "TriggerRow",
+    "align_prediction",
+    "compare_triggers",
+    "format_table",
+    "kalman_forecast",
+    "rule_events",
+    "score_firings",
 ]
 
 
@@ -237,7 +248,7 @@ def kalman_forecast(observed: Array, fps: float, lead_s: float, *, window: int =
     if window < 1:
         raise ValueError(f"window must be >= 1, found {window}")
     n_frames = obs.shape[0]
-    horizon = max(1, int(math.ceil(lead_s * fps - 1e-9)))
+    horizon = max(1, math.ceil(lead_s * fps - 1e-9))
     flat = obs.reshape(n_frames, -1)
     out = np.full((n_frames, horizon, flat.shape[1]), np.nan)
     if n_frames >= window:
@@ -382,11 +393,9 @@ def _fmt(x: float, digits: int = 2) -> str:
 
 def format_table(rows: Sequence[TriggerRow]) -> str:
     """The rows as a markdown table (one line per row, a header and a rule line)."""
-    lines = [
-        "| rule | trigger | looks ahead (ms) | firings | events | hits | precision | recall "
-        "| median lead (ms) | false / min |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
+    header = ("| rule | trigger | looks ahead (ms) | firings | events | hits | precision | recall "
+              "| median lead (ms) | false / min |")
+    lines = [header, "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         s = r.score
         lines.append(f"| {r.rule} | {r.trigger} | {r.lead_ms:g} | {s.n_fires} | {s.n_events} | {s.n_hits} "
