@@ -15,8 +15,10 @@ bytes were handed to the operating system, not when they left the cable;
 at 115200 baud a 19-byte TRIGGER then takes 1.65 ms on the wire, and a
 USB-serial adapter adds its own latency (1-16 ms; FTDI's latency timer).
 With ``ack=True`` the round trip to the controller and back, measured from
-``t_written_ns`` to the read that returned the ACK, is in each ``acked``
-event (``rtt_ns``, and in words in ``detail``).
+the start of the write to the read that returned the ACK, is in each
+``acked`` event (``rtt_ns``, and in words in ``detail``). (Not from
+``t_written_ns``: a thread switch just after the system call can push that
+past the ACK's arrival when the controller answers within microseconds.)
 
 Threads
 -------
@@ -99,7 +101,8 @@ class LinkEvent:
     detail
         Human-readable reason or measurement ("rtt 2.131 ms", "port lost: ...").
     rtt_ns
-        ``acked`` only: from ``t_written_ns`` to the read that returned the ACK.
+        ``acked`` only: from the start of the ``write()`` call to the return of
+        the read that brought the ACK.
     """
 
     seq: int
@@ -115,10 +118,12 @@ class LinkEvent:
 class _Pending:
     """A written TRIGGER waiting for its ACK."""
 
-    __slots__ = ("t_enqueued_ns", "t_written_ns", "frame", "deadline_ns", "announced", "early_ack")
+    __slots__ = ("t_enqueued_ns", "t_write_start_ns", "t_written_ns", "frame", "deadline_ns", "announced",
+                 "early_ack")
 
     def __init__(self, t_enqueued_ns: int, frame: int) -> None:
         self.t_enqueued_ns = t_enqueued_ns
+        self.t_write_start_ns = 0
         self.t_written_ns = 0
         self.frame = frame
         self.deadline_ns = 0
@@ -581,7 +586,7 @@ class SerialLink:
             entry = _Pending(t_enq, frame)
             with self._pending_lock:
                 self._pending[seq] = entry
-        t_written, problem, lost = self._write(port, data)
+        t_start, t_written, problem, lost = self._write(port, data)
         if problem:
             if entry is not None:
                 with self._pending_lock:
@@ -593,6 +598,7 @@ class SerialLink:
             return
         if entry is not None:
             with self._pending_lock:
+                entry.t_write_start_ns = t_start
                 entry.t_written_ns = t_written
                 entry.deadline_ns = t_written + int(self.ack_timeout_s * 1e9)
         self._emit(LinkEvent(seq, kind, "sent", t_enq, t_written, frame))  # type: ignore[arg-type]
@@ -605,20 +611,21 @@ class SerialLink:
             if early is not None:
                 self._report_ack(seq, entry, *early)
 
-    def _write(self, port: serial.Serial, data: bytes) -> tuple[int, str, bool]:
-        """Write ``data``: (t_written_ns, problem or "", port lost?)."""
+    def _write(self, port: serial.Serial, data: bytes) -> tuple[int, int, str, bool]:
+        """Write ``data``: (t_start_ns, t_written_ns, problem or "", port lost?)."""
+        t_start = time.perf_counter_ns()
         try:
             n = port.write(data)
         except serial.SerialTimeoutException:
             # The frame may be half out; the next frame's leading 0x00 lets
             # the controller drop the half.
-            return 0, f"write timed out after {self.write_timeout_s:g} s (controller not reading?)", False
+            return t_start, 0, f"write timed out after {self.write_timeout_s:g} s (controller not reading?)", False
         except Exception as exc:  # SerialException, OSError, or pyserial tripping over a closed fd
-            return 0, str(exc) or type(exc).__name__, True
+            return t_start, 0, str(exc) or type(exc).__name__, True
         t_written = time.perf_counter_ns()
         if n != len(data):
-            return 0, f"only {n} of {len(data)} bytes written", False
-        return t_written, "", False
+            return t_start, 0, f"only {n} of {len(data)} bytes written", False
+        return t_start, t_written, "", False
 
     def _shutdown(self) -> None:
         deadline = time.perf_counter_ns() + int(_CLOSE_BUDGET_S * 0.6 * 1e9)
@@ -702,7 +709,10 @@ class SerialLink:
         self._report_ack(msg.acked_seq, entry, t_read, msg.status)
 
     def _report_ack(self, seq: int, entry: _Pending, t_read: int, status: int) -> None:
-        rtt = max(0, t_read - entry.t_written_ns)
+        # From the start of the write: the end of write() is no bound, since
+        # a thread switch after the system call can delay it past the ACK's
+        # arrival (seen on a pty, whose controller answers in microseconds).
+        rtt = t_read - entry.t_write_start_ns
         detail = f"rtt {rtt / 1e6:.3f} ms"
         if status != AckStatus.DONE:
             self._count("rejected")
