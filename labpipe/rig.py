@@ -11,9 +11,9 @@ A rig file is TOML (the full reference is ``docs/rigs.md``)::
     port = "/dev/ttyACM0"         # absent: no controller (dry run)
     baudrate = 115200
     mode = "binary"               # or "text"
-    ack = true
-    heartbeat_s = 1.0
-    queue_size = 64
+    ack = true                    # binary mode only
+    heartbeat_s = 1.0             # 0: no heartbeats
+    queue_size = 256
 
     [source]                      # defaults for `labpipe live`
     kind = "udp"                  # replay | udp | stdin
@@ -119,19 +119,25 @@ class SerialConfig:
         ``"binary"`` (fixed-size framed commands) or ``"text"`` (one line
         per command, for a terminal or a simple sketch).
     ack
-        Whether the controller acknowledges each command (default true).
+        Whether the controller acknowledges each command (default false;
+        binary mode only: text lines carry no sequence number).
     heartbeat_s
-        Seconds between keep-alive messages; ``None``: none are sent.
+        Seconds between keep-alive messages (default 1.0; the controller
+        can switch its outputs off when they stop); ``None``: none are sent
+        (``heartbeat_s = 0`` in the file).
     queue_size
-        Commands that may wait for the link before new ones are dropped.
+        Commands that may wait for the link before new ones are dropped
+        (default 256).
+
+    The defaults are those of :class:`labpipe.live.serial_link.SerialLink`.
     """
 
     port: str | None = None
     baudrate: int = 115200
     mode: Literal["binary", "text"] = "binary"
-    ack: bool = True
-    heartbeat_s: float | None = None
-    queue_size: int = 64
+    ack: bool = False
+    heartbeat_s: float | None = 1.0
+    queue_size: int = 256
 
 
 @dataclass(frozen=True)
@@ -356,14 +362,18 @@ def load_rig(path: str | Path) -> Rig:
 
 def _parse_serial(t: _Table) -> SerialConfig:
     t.only(_SERIAL_KEYS)
-    heartbeat = t.number("heartbeat_s", None, positive=True)
+    heartbeat = t.number("heartbeat_s", 1.0, minimum=0.0)
+    mode = t.string("mode", "binary", SERIAL_MODES)
+    ack = t.boolean("ack", False)
+    if ack and mode == "text":
+        raise t.fail("ack = true needs mode = 'binary' (text lines carry no sequence number to acknowledge)")
     return SerialConfig(
         port=t.string("port", None),
         baudrate=t.integer("baudrate", 115200, 1),
-        mode=t.string("mode", "binary", SERIAL_MODES),
-        ack=t.boolean("ack", True),
-        heartbeat_s=heartbeat,
-        queue_size=t.integer("queue_size", 64, 1),
+        mode=mode,
+        ack=ack,
+        heartbeat_s=heartbeat or None,      # 0 switches heartbeats off
+        queue_size=t.integer("queue_size", 256, 1),
     )
 
 

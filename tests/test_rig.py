@@ -139,7 +139,9 @@ def test_defaults(tmp_path):
     rig = load_rig(write(tmp_path, "", "bare.toml"))
     assert rig.name == "bare" and rig.fps is None and rig.source is None and rig.rules == () and rig.regions == {}
     s = rig.serial
-    assert (s.port, s.baudrate, s.mode, s.ack, s.heartbeat_s, s.queue_size) == (None, 115200, "binary", True, None, 64)
+    assert (s.port, s.baudrate, s.mode, s.ack, s.heartbeat_s, s.queue_size) == (None, 115200, "binary", False, 1.0, 256)
+    off = load_rig(write(tmp_path, "[serial]\nheartbeat_s = 0\n")).serial
+    assert off.heartbeat_s is None
     udp = load_rig(write(tmp_path, '[source]\nkind = "udp"\nport = 9870\n')).source
     assert (udp.host, udp.port) == ("127.0.0.1", 9870)
 
@@ -171,7 +173,8 @@ BAD = [
     ("[serial]\nbaudrate = 'fast'\n", "[serial] baudrate must be an integer >= 1, found 'fast'"),
     ("[serial]\nmode = 'ascii'\n", "[serial] mode must be one of 'binary', 'text', found 'ascii'"),
     ("[serial]\nack = 1\n", "[serial] ack must be true or false, found 1"),
-    ("[serial]\nheartbeat_s = 0\n", "[serial] heartbeat_s must be a positive number, found 0"),
+    ("[serial]\nheartbeat_s = -1\n", "[serial] heartbeat_s must be a number >= 0, found -1"),
+    ("[serial]\nmode = 'text'\nack = true\n", "[serial] ack = true needs mode = 'binary'"),
     ("[source]\nport = 1\n", "[source] is missing 'kind'"),
     ("[source]\nkind = 'udp'\n", "[source] kind 'udp' needs a port"),
     ("[source]\nkind = 'udp'\nport = 70000\n", "[source] port must be an integer 1..65535, found 70000"),
@@ -199,6 +202,7 @@ BAD = [
     (LEAF + "action = 'toggle'\n", "[rules.r] action must be one of 'pulse', 'on', 'off'"),
     (LEAF.replace("pulse_ms = 10", "pulse_ms = 2.5"), "[rules.r] pulse_ms must be an integer 1..65535, found 2.5"),
     (LEAF + "lead_ms = -5\n", "[rules.r] lead_ms must be a number >= 0, found -5"),
+    (LEAF + "lead_ms = 40000\n", "[rules.r] lead_ms must be at most 32767"),
     (LEAF + "refractory_ms = 'long'\n", "[rules.r] refractory_ms must be a number >= 0, found 'long'"),
     (LEAF + "min_frames = 0\n", "[rules.r] min_frames must be an integer >= 1, found 0"),
     (LEAF + "individual = -1\n", "[rules.r] individual must be an index >= 0 or a name, found -1"),

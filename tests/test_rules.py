@@ -277,7 +277,8 @@ def test_engine_firing_fields_max_lead_and_reset():
     obs = band_trajectory([5.0])[0]
     (f,) = eng.step(0, 0.0, obs)
     assert (f.rule_id, f.rule, f.frame, f.t_s, f.lead_ms, f.channel, f.action, f.pulse_ms) == \
-        (7, "a", 0, 0.0, 0.0, 3, "pulse", 50)
+        (7, "a", 0, 0.0, 0, 3, "pulse", 50)
+    assert isinstance(f.lead_ms, int)      # the command carries whole ms
     assert eng.step(1, 0.04, obs) == []              # still inside: no second firing
     eng.reset()
     assert [x.rule for x in eng.step(2, 0.08, obs)] == ["a"]
@@ -394,3 +395,20 @@ def test_offline_needs_a_forecast_for_lead_rules():
         evaluate_offline([rule(SpeedCondition("j0", above=1.0), lead_ms=40)], SK, FPS, obs)
     with pytest.raises(LabpipeError, match="individual 2 does not exist"):
         evaluate_offline([rule(SpeedCondition("j0", above=1.0), individual=2)], SK, FPS, obs)
+
+
+def test_firings_encode_with_the_wire_protocol():
+    """Every field of a Firing fits the controller's TRIGGER message as it is."""
+    from labpipe.live.protocol import Decoder, encode_trigger
+
+    rules = [rule(RegionCondition(SQUARE, "j0"), name="p", channel=3, pulse_ms=50, rule_id=7, lead_ms=12.6),
+             rule(RegionCondition(SQUARE, "j0"), name="o", action="off", pulse_ms=None, rule_id=8)]
+    eng = RuleEngine(rules, SK, FPS)
+    obs = band_trajectory([5.0])[0]
+    fc = np.repeat(obs[None], 2, axis=0)
+    firings = eng.step(0, 0.0, obs, fc, np.array([0.04, 0.08]))
+    assert [f.lead_ms for f in firings] == [13, 0]
+    for f in firings:
+        (msg,) = Decoder().feed(encode_trigger(seq=1, t_us=0, rule_id=f.rule_id, channel=f.channel,
+                                               action=f.action, pulse_ms=f.pulse_ms, lead_ms=f.lead_ms))
+        assert (msg.rule_id, msg.channel, msg.pulse_ms, msg.lead_ms) == (f.rule_id, f.channel, f.pulse_ms, f.lead_ms)

@@ -72,6 +72,8 @@ AXIS_NAMES = "xyz"
 ACTIONS = ("pulse", "on", "off")
 #: Largest ``pulse_ms`` a command can carry (the controller's field is 16 bits).
 MAX_PULSE_MS = 65535
+#: Largest ``lead_ms`` a command can carry (a signed 16-bit field on the wire).
+MAX_LEAD_MS = 32767
 
 __all__ = [
     "AllOf",
@@ -427,7 +429,8 @@ class RuleSpec:
         Stable 8-bit id sent with the command (0..255).
     lead_ms
         How far ahead the rule looks: the pose forecast ``lead_ms`` after
-        the current frame is tested. 0 tests the observed pose.
+        the current frame is tested. 0 tests the observed pose. At most
+        32767 (the command carries it as a 16-bit integer).
     min_frames
         Consecutive frames the condition must hold before the rule fires.
     refractory_ms
@@ -472,6 +475,8 @@ class RuleSpec:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"{key} must be a number >= 0, found {value!r}")
             object.__setattr__(self, key, float(value))
+        if self.lead_ms > MAX_LEAD_MS:
+            raise ValueError(f"lead_ms must be at most {MAX_LEAD_MS} (16 bits on the wire), found {self.lead_ms:g}")
         if isinstance(self.individual, bool) or not isinstance(self.individual, (int, str)) \
                 or (isinstance(self.individual, int) and self.individual < 0) or self.individual == "":
             raise ValueError(f"individual must be an index >= 0 or a name, found {self.individual!r}")
@@ -496,7 +501,8 @@ class Firing:
         The frame (and its time, seconds) at which the rule fired: when
         the command is sent, not when the predicted event is due.
     lead_ms
-        How far ahead the rule looked (the event is due about this much later).
+        How far ahead the rule looked (the event is due about this much
+        later), rounded to whole ms as the command carries it.
     channel, action, pulse_ms
         The command (``pulse_ms`` 0 for ``on`` / ``off``).
     """
@@ -505,7 +511,7 @@ class Firing:
     rule: str
     frame: int
     t_s: float
-    lead_ms: float
+    lead_ms: int
     channel: int
     action: str
     pulse_ms: int
@@ -665,7 +671,7 @@ class BoundRule:
 
     def firing(self, frame: int, t_s: float) -> Firing:
         s = self.spec
-        return Firing(rule_id=s.rule_id, rule=s.name, frame=int(frame), t_s=float(t_s), lead_ms=s.lead_ms,
+        return Firing(rule_id=s.rule_id, rule=s.name, frame=int(frame), t_s=float(t_s), lead_ms=round(s.lead_ms),
                       channel=s.channel, action=s.action, pulse_ms=int(s.pulse_ms or 0))
 
 
