@@ -234,6 +234,8 @@ def _uint(name: str, value: Any, bits: int) -> int:
 
 def _action(value: Action | int | str) -> Action:
     """An :class:`Action` from the enum, its value or its name (``"pulse"``)."""
+    if type(value) is Action:
+        return value  # the common case first: Action(...) on a member costs a microsecond
     if isinstance(value, str):
         try:
             return Action[value.upper()]

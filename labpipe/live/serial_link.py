@@ -288,11 +288,12 @@ class SerialLink:
             self._install(self._open_port())
         self._state = "open"
         self._waiting = self.wait_for_port and not self.dry_run
-        self._writer = threading.Thread(target=self._write_loop, name="labpipe-serial-writer", daemon=True)
-        self._writer.start()
+        # The reader first: the writer joins it when it stops.
         if not self.dry_run:
             self._reader = threading.Thread(target=self._read_loop, name="labpipe-serial-reader", daemon=True)
             self._reader.start()
+        self._writer = threading.Thread(target=self._write_loop, name="labpipe-serial-writer", daemon=True)
+        self._writer.start()
         if self._waiting:
             while not (self._connected.wait(_WRITER_POLL_S) or self._closing.is_set()):
                 pass
@@ -312,7 +313,7 @@ class SerialLink:
         except queue.Full:
             pass  # the writer polls _closing as well
         for thread in (self._writer, self._reader):
-            if thread is not None:
+            if thread is not None and thread.ident is not None:  # started (open() may be racing us)
                 thread.join(timeout=_CLOSE_BUDGET_S + 0.1)
                 if thread.is_alive():
                     log.warning("serial port %s: %s did not stop in time", self.port, thread.name)
@@ -653,7 +654,7 @@ class SerialLink:
                 port.cancel_read()
             except Exception:
                 pass
-        if self._reader is not None:
+        if self._reader is not None and self._reader.ident is not None:
             self._reader.join(timeout=0.2)
         if port is not None:
             self._port = None
