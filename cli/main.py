@@ -143,7 +143,8 @@ def info(file: Path, fmt: str, skeleton: str | None) -> None:
     """Say what a file holds: frames, skeleton, units, fit, provenance.
 
     Works on labpipe sessions, on any input file ingest can read (that
-    file is read, not converted), and on model bundles (folders).
+    file is read, not converted), on model bundles (folders) and on the
+    event logs of ``labpipe live`` (also while the loop still writes them).
 
     \b
     Example:
@@ -154,6 +155,14 @@ def info(file: Path, fmt: str, skeleton: str | None) -> None:
     from labpipe.io import read
     from labpipe.summary import describe_bundle, describe_session
 
+    from labpipe.live.eventlog import is_event_log
+
+    if file.is_file() and is_event_log(file):
+        from labpipe.live.eventlog import read_event_log, summarize_event_log
+
+        for line in summarize_event_log(read_event_log(file)):
+            click.echo(line)
+        return
     if file.is_dir() and (file / "model.json").exists():
         from labpipe.bundle import load_bundle
 
@@ -586,6 +595,81 @@ def predict_cmd(bundle_dir: Path, session_file: Path, output: Path, horizon_ms: 
     write_prediction(pred, output, str(bundle_dir), str(session_file))
     click.echo(f"{output}: {len(pred.frame_index)} forecasts x {len(pred.horizon_s)} frames "
                f"({pred.horizon_s[-1] * 1000:.0f} ms ahead at {pred.fps:g} fps)")
+
+
+def _rate(value: str | None) -> float | None:
+    if value in (None, "fast"):
+        return None
+    try:
+        rate = float(value)
+    except ValueError:
+        raise click.BadParameter(f"expected 'real', 'fast' or frames per second, got {value!r}") from None
+    if not rate > 0:
+        raise click.BadParameter("frames per second must be > 0")
+    return rate
+
+
+@main.command("live")
+@click.option("--rig", "rig_file", type=click.Path(path_type=Path), required=True,
+              help="Rig file: serial port, regions and trigger rules.")
+@click.option("--model", "model_dir", type=click.Path(path_type=Path), help="Model bundle to forecast with.")
+@click.option("--predictor", type=click.Choice(["model", "kalman", "observed"]), default="model", show_default=True,
+              help="What the rules look at: the model's forecast, a Kalman extrapolation, or the observed pose.")
+@click.option("--replay", type=click.Path(path_type=Path), help="Replay a session (or any input ingest reads).")
+@click.option("--rate", default="real", show_default=True,
+              help="Replay pace: 'real' (the session's fps), 'fast' (as fast as the loop goes) or frames/s.")
+@click.option("--udp", help="Listen for JSON poses on [HOST:]PORT (localhost unless --allow-remote).")
+@click.option("--stdin", "use_stdin", is_flag=True, help="Read poses from stdin, one message per line.")
+@click.option("--allow-remote", is_flag=True, help="Allow --udp on an address other than localhost.")
+@click.option("--individuals", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Animals per pose on --udp/--stdin.")
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Joints with a lower tracker likelihood count as missing.")
+@click.option("--port", help="Serial port of the controller (overrides the rig file).")
+@click.option("--dry-run", is_flag=True, help="Run without hardware: serial messages are only logged.")
+@click.option("--wait-for-port", is_flag=True, help="Wait for an absent serial port instead of failing.")
+@click.option("--log", "log_file", type=click.Path(path_type=Path), help="Event log to write (.h5).")
+@click.option("--send-pose-ms", type=click.FloatRange(min=0), help="Also send the pose forecast this far ahead, every frame.")
+@click.option("--frames", "max_frames", type=click.IntRange(min=1), help="Stop after this many frames.")
+@click.option("--evaluate", is_flag=True, help="With --replay: score the rules offline against what happened next.")
+@click.option("--latency-ms", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="With --evaluate: delay added to every firing (the rig's end-to-end latency).")
+@_fail_cleanly
+def live_cmd(rig_file: Path, model_dir: Path | None, predictor: str, replay: Path | None, rate: str,
+             udp: str | None, use_stdin: bool, allow_remote: bool, individuals: int, min_confidence: float,
+             port: str | None, dry_run: bool, wait_for_port: bool, log_file: Path | None,
+             send_pose_ms: float | None, max_frames: int | None, evaluate: bool, latency_ms: float) -> None:
+    """Forecast poses live and trigger the stimulus controller on where the animal will be.
+
+    Reads poses from a replayed session, a UDP socket or stdin; forecasts
+    each frame with the model (or Kalman / observed pose, for comparison);
+    evaluates the rig's trigger rules; sends commands over the serial port;
+    logs every frame, firing, serial message and input problem to HDF5.
+
+    With --evaluate, nothing runs live: the rules are scored on the
+    replayed session against what really happened next, for the model, a
+    Kalman extrapolation and the observed pose.
+
+    \b
+    Example:
+      labpipe live --rig rigs/examples/mouse_region.toml --model runs/mouse_hmr --replay mouse_S2.h5 --dry-run
+      labpipe live --rig rig.toml --model runs/mouse_hmr --udp 9870 --port /dev/ttyACM0
+      labpipe live --rig rig.toml --model runs/mouse_hmr --replay mouse_S2.h5 --evaluate
+    """
+    from labpipe.live.app import LiveOptions, evaluate_replay, run_live
+
+    if evaluate:
+        if replay is None:
+            raise click.UsageError("--evaluate needs --replay SESSION")
+        table, _ = evaluate_replay(rig_file, model_dir if predictor == "model" else None, replay, latency_ms)
+        click.echo(table, nl=False)
+        return
+    rate_hz = "real" if rate == "real" else _rate(rate)
+    opts = LiveOptions(model=model_dir, predictor=predictor, replay=replay, rate_hz=rate_hz, udp=udp,
+                       stdin=use_stdin, allow_remote=allow_remote, individuals=individuals, port=port,
+                       dry_run=dry_run, wait_for_port=wait_for_port, log=log_file, pose_lead_ms=send_pose_ms,
+                       max_frames=max_frames, min_confidence=min_confidence)
+    run_live(rig_file, opts, echo=click.echo)
 
 
 if __name__ == "__main__":  # pragma: no cover

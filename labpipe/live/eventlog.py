@@ -120,6 +120,14 @@ class EventLog:
     def problem(self, t_ns: int, where: str, problem: str, dropped_frames: int = 0) -> None:
         self._rows["problems"].append((t_ns, _clip(where, 32), _clip(problem, 160), dropped_frames))
 
+    def attrs_update(self, values: dict[str, Any]) -> None:
+        """Record more run attributes (plain values; others as JSON)."""
+        with self._write_lock:
+            if self._file is None:
+                return
+            for k, v in values.items():
+                self._file.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
+
     # -- background writer
     def _run(self) -> None:
         while not self._stop.wait(self.flush_s):
@@ -241,5 +249,8 @@ def summarize_event_log(log: dict[str, Any]) -> list[str]:
     else:
         lines.append("input problems: 0")
     if "summary" in a:
-        lines.append(f"summary: {a['summary']}")
+        link = json.loads(a["summary"]).get("serial", {})
+        shown = {k: v for k, v in link.items() if v and k not in ("submitted",)}
+        if shown:
+            lines.append("serial link: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
     return lines
