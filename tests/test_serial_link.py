@@ -5,8 +5,8 @@ from __future__ import annotations
 import statistics
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
@@ -117,7 +117,7 @@ def test_messages_arrive_in_order_with_their_payloads(emu, port_path, log, rng):
 
 def test_pulses_drive_the_emulated_ttl(emu, port_path, log):
     with make_link(port_path, log) as link:
-        link.send_trigger(1, 2, "pulse", 30)
+        link.send_trigger(1, 2, "pulse", 150)  # long enough to be still on when we look
         link.send_trigger(1, 3, "on")
         assert emu.wait_for(2, WAIT)
         assert emu.level(2) == 1 and emu.level(3) == 1
@@ -128,7 +128,7 @@ def test_pulses_drive_the_emulated_ttl(emu, port_path, log):
         time.sleep(0.005)
     ch2 = [e for e in emu.edges if e.channel == 2]
     assert [e.level for e in ch2] == [1, 0]
-    assert 30e6 <= ch2[1].t_ns - ch2[0].t_ns < 30e6 + 0.5e9
+    assert 150e6 <= ch2[1].t_ns - ch2[0].t_ns < 150e6 + 0.5e9
     assert emu.level(3) == 0
 
 

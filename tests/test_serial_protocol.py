@@ -146,7 +146,7 @@ def test_frame_split_across_feeds():
 @given(st.binary(max_size=600), st.binary(max_size=600))
 def test_frame_surrounded_by_garbage_is_recovered(before, after):
     frame = P.encode_trigger(77, 88, 1, 2, "on", 0, 5)
-    msgs, dec = decode_all(before + frame + after)
+    msgs, _ = decode_all(before + frame + after)
     hits = [m for m in msgs if m.kind is MsgType.TRIGGER and m.seq == 77 and m.t_us == 88 and m.lead_ms == 5]
     assert hits  # the garbage may hold lucky frames too, but never hides this one
 

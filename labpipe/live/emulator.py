@@ -34,8 +34,8 @@ from typing import Literal
 
 from labpipe.errors import LabpipeError
 from labpipe.live.protocol import (
-    Action,
     AckStatus,
+    Action,
     Decoder,
     Message,
     MsgType,

@@ -100,6 +100,8 @@ _ACK = struct.Struct("<BHIHB")
 _POSE_HEAD = struct.Struct("<BHIBB")
 _CRC = struct.Struct("<H")
 
+_CODE = tuple(bytes((n + 1,)) for n in range(254))  # COBS code byte for a run of n bytes
+
 _PAYLOAD_SIZE = {MsgType.TRIGGER: 7, MsgType.HEARTBEAT: 1, MsgType.ACK: 3}
 
 
@@ -180,8 +182,11 @@ def cobs_encode(data: bytes) -> bytes:
     0x00 that follows it (except at the very end). The output is 1 byte
     longer than the input per started 254 bytes, and contains no 0x00.
     """
+    runs = data.split(b"\x00")
+    if all(len(run) < 254 for run in runs):  # every run fits one group: all but huge poses
+        return b"".join([_CODE[len(run)] + run for run in runs])
     out = bytearray()
-    for run in data.split(b"\x00"):
+    for run in runs:
         while len(run) >= 254:
             out.append(0xFF)
             out += run[:254]

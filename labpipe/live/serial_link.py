@@ -50,8 +50,9 @@ import queue
 import stat
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 import serial
@@ -59,7 +60,7 @@ from numpy.typing import NDArray
 
 from labpipe.errors import LabpipeError
 from labpipe.live import protocol
-from labpipe.live.protocol import Action, AckStatus, Decoder, MsgType
+from labpipe.live.protocol import AckStatus, Action, Decoder, MsgType
 
 log = logging.getLogger(__name__)
 
@@ -637,7 +638,7 @@ class SerialLink:
                 break
             if item is _STOP or item is _WAKE:
                 continue
-            seq, kind, data, t_enq, frame = item  # type: ignore[misc]
+            seq, kind, _, t_enq, frame = item  # type: ignore[misc]
             if time.perf_counter_ns() < deadline:
                 self._send(item)  # type: ignore[arg-type]
             else:
