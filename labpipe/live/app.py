@@ -16,14 +16,11 @@ Kalman extrapolation and on the observed pose (:mod:`labpipe.live.score`).
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TextIO
-
-import numpy as np
 
 from labpipe.bundle import Bundle, check_skeleton, load_bundle
 from labpipe.errors import InputError, LabpipeError
@@ -31,7 +28,7 @@ from labpipe.live.eventlog import EventLog, read_event_log, summarize_event_log
 from labpipe.live.loop import LoopStats, run_loop
 from labpipe.live.predictor import KalmanForecaster, ModelForecaster, ObservedForecaster
 from labpipe.live.serial_link import LinkEvent, SerialLink
-from labpipe.live.sources import DEFAULT_UDP_PORT, ReplaySource, StdinSource, UdpSource
+from labpipe.live.sources import ReplaySource, StdinSource, UdpSource
 from labpipe.rig import Rig, load_rig
 from labpipe.session import Session
 from labpipe.skeleton import Skeleton, load_skeleton
@@ -65,7 +62,7 @@ class LiveOptions:
         Serial port (overrides the rig's), run without hardware, wait for an
         absent port instead of refusing to start.
     log
-        Event log path (default :func:`default_log_path`).
+        Event log path (default :func:`default_log_path`); never overwritten.
     pose_lead_ms
         Also send the forecast pose this far ahead every frame.
     max_frames
@@ -87,6 +84,7 @@ class LiveOptions:
     pose_lead_ms: float | None = None
     max_frames: int | None = None
     min_confidence: float = 0.0
+    stdin_stream: TextIO | None = None  # instead of sys.stdin (tests, embedding)
 
 
 def default_log_path() -> Path:
@@ -136,7 +134,7 @@ def _read_session(path: Path) -> Session:
 
 
 def run_live(rig_path: str | Path, opts: LiveOptions, echo: Callable[[str], None] = print,
-             stop: threading.Event | None = None, stdin: TextIO | None = None) -> tuple[LoopStats, Path]:
+             stop: threading.Event | None = None) -> tuple[LoopStats, Path]:
     """Run the closed loop (module docstring); returns the loop's stats and the log path."""
     rig = load_rig(rig_path)
     sources = [opts.replay is not None, opts.udp is not None, opts.stdin]
@@ -147,6 +145,9 @@ def run_live(rig_path: str | Path, opts: LiveOptions, echo: Callable[[str], None
     skeleton = _stream_skeleton(rig, bundle, session)
     if bundle is not None:
         check_skeleton(bundle, skeleton.to_toml(), str(opts.replay or "the stream"))
+        if session is not None and abs(session.fps - bundle.fps) > 1e-6:
+            raise InputError(opts.replay, f"session at {session.fps:g} fps, the model forecasts at {bundle.fps:g} fps "
+                             "(one pose per model frame); resample the session first")
     fps = float(bundle.fps if bundle is not None else (rig.fps or (session.fps if session else skeleton.fps)))
     n_ind = session.n_individuals if session is not None else int(opts.individuals)
     units = session.units if session is not None else rig.units
@@ -156,63 +157,82 @@ def run_live(rig_path: str | Path, opts: LiveOptions, echo: Callable[[str], None
     forecaster = _forecaster(opts, bundle, skeleton, fps, horizon_ms, n_ind)
     dims = session.n_dims if session is not None else _model_dims(bundle)
     log_path = Path(opts.log) if opts.log is not None else default_log_path()
+    if log_path.exists():
+        raise InputError(log_path, "event log already exists; choose another --log path")
     port = opts.port or rig.serial.port
     dry_run = opts.dry_run or port is None
-    meta = {"rig": str(rig.path), "model": str(opts.model or ""), "predictor": forecaster.name,
-            "fps": fps, "rules": {str(r.rule_id): r.name for r in rig.rules},
-            "serial_port": port or "", "dry_run": int(dry_run)}
-    log = EventLog(log_path, meta)
+    # The source and the port are opened before the log exists, so a refusal
+    # (remote address, absent port) leaves no empty log behind; what they
+    # report meanwhile waits here.
+    early: list[tuple[str, tuple]] = []
+    sink: list[EventLog] = []
 
     def on_link(ev: LinkEvent) -> None:
-        log.serial(ev.seq, ev.kind, ev.status, ev.t_enqueued_ns, ev.t_written_ns, ev.frame, ev.detail)
+        row = (ev.seq, ev.kind, ev.status, ev.t_enqueued_ns, ev.t_written_ns, ev.frame, ev.detail)
+        sink[0].serial(*row) if sink else early.append(("serial", row))
 
-    def on_problem(p) -> None:
-        log.problem(p.t_ns, p.where, p.problem, p.dropped_frames)
+    def on_problem(pr) -> None:
+        row = (pr.t_ns, pr.where, pr.problem, pr.dropped_frames)
+        sink[0].problem(*row) if sink else early.append(("problem", row))
 
-    link = None
+    src, source_name = _open_source(opts, session, n_ind, skeleton, dims, on_problem, echo)
+    link = SerialLink(port or "<dry-run>", rig.serial.baudrate, rig.serial.mode, rig.serial.ack,
+                      on_event=on_link, wait_for_port=opts.wait_for_port, dry_run=dry_run,
+                      heartbeat_s=rig.serial.heartbeat_s, queue_size=rig.serial.queue_size)
     try:
-        if opts.replay is not None:
-            src = ReplaySource(session, session.fps if opts.rate_hz == "real" else opts.rate_hz)
-            log.attrs_update({"source": f"replay {opts.replay}"})
-        elif opts.udp is not None:
-            host, udp_port = _parse_udp(opts.udp)
-            src = UdpSource(host, udp_port, n_ind, skeleton.n_joints, dims, on_problem=on_problem,
-                            min_confidence=opts.min_confidence, allow_remote=opts.allow_remote)
-            log.attrs_update({"source": f"udp {host}:{src.address[1]}"})
-            echo(f"listening for poses on udp {host}:{src.address[1]}")
-        else:
-            src = StdinSource(stdin or sys.stdin, n_ind, skeleton.n_joints, dims, on_problem=on_problem,
-                              min_confidence=opts.min_confidence)
-            log.attrs_update({"source": "stdin"})
-        link = SerialLink(port or "<dry-run>", rig.serial.baudrate, rig.serial.mode, rig.serial.ack,
-                          on_event=on_link, wait_for_port=opts.wait_for_port, dry_run=dry_run,
-                          heartbeat_s=rig.serial.heartbeat_s, queue_size=rig.serial.queue_size)
         if opts.wait_for_port and not dry_run:
             echo(f"waiting for serial port {port} ...")
         link.open()
-        echo(f"live: {forecaster.name} forecasts {forecaster.horizon_s[-1] * 1000:.0f} ms ahead, "
-             f"{len(rig.rules)} rule(s), serial {'dry run' if dry_run else port}, log {log_path}")
-        period = src.period_ns if isinstance(src, ReplaySource) else 0
-        pose_lead = None if opts.pose_lead_ms is None else opts.pose_lead_ms / 1000.0
-        try:
-            stats = run_loop(src, forecaster, engine, link, log, period_ns=period, pose_lead_s=pose_lead,
-                             stop=stop, max_frames=opts.max_frames)
-        except KeyboardInterrupt:
-            stats = LoopStats()
-            echo("interrupted")
-        finally:
-            src.close()
+    except BaseException:
+        src.close()
+        raise
+    meta = {"rig": str(rig.path), "model": str(opts.model or ""), "predictor": forecaster.name,
+            "source": source_name, "fps": fps, "rules": {str(r.rule_id): r.name for r in rig.rules},
+            "serial_port": port or "", "dry_run": int(dry_run)}
+    try:
+        log = EventLog(log_path, meta)
+    except BaseException:
+        src.close()
+        link.close()
+        raise
+    sink.append(log)
+    for table, row in early:
+        getattr(log, table)(*row)
+    echo(f"live: {forecaster.name} forecasts {forecaster.horizon_s[-1] * 1000:.0f} ms ahead, "
+         f"{len(rig.rules)} rule(s), serial {'dry run' if dry_run else port}, log {log_path}")
+    period = src.period_ns if isinstance(src, ReplaySource) else 0
+    pose_lead = None if opts.pose_lead_ms is None else opts.pose_lead_ms / 1000.0
+    stats = LoopStats()
+    try:
+        stats = run_loop(src, forecaster, engine, link, log, period_ns=period, pose_lead_s=pose_lead,
+                         stop=stop, max_frames=opts.max_frames)
+    except KeyboardInterrupt:
+        echo("interrupted")
     finally:
-        if link is not None:
-            link.close()
-            summary_link = link.stats()
-        else:
-            summary_link = {}
+        src.close()
+        link.close()
+    summary_link = link.stats()
     summary = stats.summary() | {"serial": summary_link}
     log.close(summary)
     for line in summarize_event_log(read_event_log(log_path)):
         echo(line)
     return stats, log_path
+
+
+def _open_source(opts: LiveOptions, session: Session | None, n_ind: int, skeleton: Skeleton, dims: int,
+                 on_problem, echo: Callable[[str], None]):
+    """The pose source the options ask for, and its name for the log."""
+    if opts.replay is not None:
+        rate = session.fps if opts.rate_hz == "real" else opts.rate_hz
+        return ReplaySource(session, rate), f"replay {opts.replay}"
+    if opts.udp is not None:
+        host, udp_port = _parse_udp(opts.udp)
+        src = UdpSource(host, udp_port, n_ind, skeleton.n_joints, dims, on_problem=on_problem,
+                        min_confidence=opts.min_confidence, allow_remote=opts.allow_remote)
+        echo(f"listening for poses on udp {host}:{src.address[1]}")
+        return src, f"udp {host}:{src.address[1]}"
+    return StdinSource(opts.stdin_stream or sys.stdin, n_ind, skeleton.n_joints, dims, on_problem=on_problem,
+                       min_confidence=opts.min_confidence), "stdin"
 
 
 def _model_dims(bundle: Bundle | None) -> int:
