@@ -52,6 +52,31 @@ def sketch_sim(tmp_path_factory) -> Path:
     return out / "sketch_sim"
 
 
+def _arduino_avr_core() -> Path | None:
+    """An installed Arduino AVR core (Debian's arduino-core-avr, or arduino-cli's), if any."""
+    candidates = [Path("/usr/share/arduino/hardware/arduino/avr"),
+                  *sorted((Path.home() / ".arduino15/packages/arduino/hardware/avr").glob("*"))]
+    return next((c for c in candidates if (c / "cores/arduino/Arduino.h").exists()), None)
+
+
+def test_firmware_compiles_for_an_uno(tmp_path):
+    """The sketch and parser build for an ATmega328P (16-bit int) without a warning."""
+    core = _arduino_avr_core()
+    if shutil.which("avr-gcc") is None or shutil.which("avr-g++") is None or core is None:
+        pytest.skip("avr-gcc or the Arduino AVR core is not installed (apt install gcc-avr avr-libc arduino-core-avr)")
+    flags = ["-Os", "-mmcu=atmega328p", "-DF_CPU=16000000L", "-DARDUINO=10807", "-DARDUINO_AVR_UNO",
+             "-DARDUINO_ARCH_AVR", f"-I{core / 'cores/arduino'}", f"-I{core / 'variants/standard'}", f"-I{SKETCH}",
+             "-Wall", "-Wextra", "-Werror"]
+    _compile(["avr-gcc", *flags, "-std=c99", "-Wpedantic", "-Wconversion", "-c", str(SKETCH / "lp_protocol.c"),
+              "-o", str(tmp_path / "lp.o")])
+    # What the Arduino IDE makes of a .ino: Arduino.h first, then the sketch.
+    cpp = tmp_path / "sketch.cpp"
+    cpp.write_text('#include <Arduino.h>\n#line 1 "labpipe_controller.ino"\n'
+                   + (SKETCH / "labpipe_controller.ino").read_text())
+    _compile(["avr-g++", *flags, "-std=gnu++11", "-fno-exceptions", "-fno-threadsafe-statics", "-c", str(cpp),
+              "-o", str(tmp_path / "sketch.o")])
+
+
 def c_lines(exe: Path, data: bytes) -> list[str]:
     done = subprocess.run([str(exe)], input=data, capture_output=True, check=True)
     return done.stdout.decode().splitlines()

@@ -96,7 +96,7 @@ static void send_ack(uint16_t acked_seq, uint8_t status)
     }
 }
 
-static void handle(const lp_message *m)
+static void handle_message(const lp_message *m)
 {
     host_heard = true;
     outputs_cleared = false;
@@ -155,7 +155,7 @@ void loop()
        watch running under a flood of input. */
     for (uint8_t budget = 64; budget > 0 && Serial.available() > 0; budget--) {
         if (lp_parser_feed(&parser, (uint8_t)Serial.read(), &msg)) {
-            handle(&msg);
+            handle_message(&msg);
         }
         end_pulses();
     }
