@@ -63,8 +63,9 @@ class LiveOptions:
         absent port instead of refusing to start.
     log
         Event log path (default :func:`default_log_path`); never overwritten.
-    pose_lead_ms
-        Also send the forecast pose this far ahead every frame.
+    pose_lead_ms, pose_joints
+        Also send the forecast pose this far ahead every frame, of these
+        joints (names; default all).
     max_frames
         Stop after this many frames.
     """
@@ -82,6 +83,7 @@ class LiveOptions:
     wait_for_port: bool = False
     log: Path | None = None
     pose_lead_ms: float | None = None
+    pose_joints: list[str] | None = None
     max_frames: int | None = None
     min_confidence: float = 0.0
     stdin_stream: TextIO | None = None  # instead of sys.stdin (tests, embedding)
@@ -156,6 +158,7 @@ def run_live(rig_path: str | Path, opts: LiveOptions, echo: Callable[[str], None
     horizon_ms = max(rig.max_lead_ms, opts.pose_lead_ms or 0.0, 1000.0 / fps)
     forecaster = _forecaster(opts, bundle, skeleton, fps, horizon_ms, n_ind)
     dims = session.n_dims if session is not None else _model_dims(bundle)
+    joints = None if opts.pose_joints is None else [skeleton.index(j) for j in opts.pose_joints]
     log_path = Path(opts.log) if opts.log is not None else default_log_path()
     if log_path.exists():
         raise InputError(log_path, "event log already exists; choose another --log path")
@@ -205,7 +208,7 @@ def run_live(rig_path: str | Path, opts: LiveOptions, echo: Callable[[str], None
     stats = LoopStats()
     try:
         stats = run_loop(src, forecaster, engine, link, log, period_ns=period, pose_lead_s=pose_lead,
-                         stop=stop, max_frames=opts.max_frames)
+                         pose_joints=joints, stop=stop, max_frames=opts.max_frames)
     except KeyboardInterrupt:
         echo("interrupted")
     finally:

@@ -94,6 +94,7 @@ def run_loop(
     log: EventLog,
     period_ns: int = 0,
     pose_lead_s: float | None = None,
+    pose_joints: list[int] | None = None,
     stop: threading.Event | None = None,
     max_frames: int | None = None,
 ) -> LoopStats:
@@ -111,6 +112,9 @@ def run_loop(
     pose_lead_s
         If set, also send the forecast pose this far ahead every frame (a
         POSE message), for controllers that act on poses themselves.
+    pose_joints
+        Joints (indices) that POSE message carries, default all; a message
+        holds at most 61 numbers (:mod:`labpipe.live.protocol`).
     """
     stats = LoopStats()
     nan_pose: NDArray[np.float64] | None = None
@@ -141,7 +145,8 @@ def run_loop(
             log.firing(fr.index, time.perf_counter_ns(), fi.rule_id, fi.lead_ms, fi.channel, fi.action,
                        fi.pulse_ms, seq)
         if link is not None and pose_lead_s is not None and forecast is not None:
-            link.send_pose(pose_at_lead(forecast, horizon_s, pose_lead_s)[0], frame=fr.index)
+            pose = pose_at_lead(forecast, horizon_s, pose_lead_s)[0]
+            link.send_pose(pose if pose_joints is None else pose[pose_joints], frame=fr.index)
         t_done = time.perf_counter_ns()
         overrun = bool(period_ns) and t_done > fr.due_ns + period_ns
         log.frame(fr.index, fr.t_recv_ns, t_forecast, t_done, forecast is not None, overrun, len(firings))
