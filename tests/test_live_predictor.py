@@ -19,7 +19,7 @@ from labpipe.skeleton import load_skeleton
 
 def tiny_bundle(kind: str, species: str = "mouse", t_in: int = 12) -> Bundle:
     skel = load_skeleton(f"liex-{species}")
-    per = 2 if kind == "liex_transport" else 3
+    per = 3 if kind == "liex_lie" else 2
     torch.manual_seed(0)
     model = build_model("hmr", input_size=per * (skel.n_joints - 1), hidden_size=8)
     return Bundle(kind="hmr", model_config=model.config, features={"kind": kind, "species": species},
@@ -46,25 +46,53 @@ def test_ring_window_is_last_rows_in_order():
     assert r.full and r.count == 7
 
 
-@pytest.mark.parametrize("kind", ["liex_transport", "liex_lie"])
+@pytest.mark.parametrize("kind", ["liex_transport", "liex_lie", "liex_canonical"])
 @pytest.mark.parametrize("species", ["mouse", "fish"])
 def test_streaming_features_and_forecasts_equal_offline(kind, species, mouse, fish):
     session = mouse if species == "mouse" else fish
     bundle = tiny_bundle(kind, species)
-    feats, _ = encode_session(bundle, session, "s")  # (T, I, F), the offline path
+    feats, ctx = encode_session(bundle, session, "s")  # (T, I, F), the offline path
+    if kind == "liex_canonical":
+        feats[..., 0] = ctx["yaw"]
     live = ModelForecaster(bundle, session.skeleton, horizon_ms=200)
     model = bundle.build()
-    for t in range(40):
+    for t in range(150):
         live.push(session.keypoints[t])
-        np.testing.assert_allclose(live.feats.last()[0], feats[t], atol=2e-5)
+        got = live.feats.last()[0].astype(np.float64)
+        if kind == "liex_canonical":
+            got[:, 0] = live.codec.yaw.last()[0]
+        np.testing.assert_allclose(got, feats[t], atol=2e-5)
         fc = live.forecast()
         if t < 11:
             assert fc is None
             continue
+        win = feats[t - 11 : t + 1].copy()
+        if kind == "liex_canonical":
+            win[..., 0] -= win[-1:, :, 0]
         with torch.no_grad():
-            ref = model(torch.from_numpy(np.ascontiguousarray(feats[t - 11 : t + 1].swapaxes(0, 1))), 5).numpy()
+            ref = model(torch.from_numpy(np.ascontiguousarray(win.swapaxes(0, 1)).astype(np.float32)), 5).numpy()
         np.testing.assert_allclose(live.last_features, ref.swapaxes(0, 1), atol=1e-4)
         assert fc.shape == (5, 1, session.n_joints, 3) and np.isfinite(fc).all()
+
+
+@pytest.mark.parametrize("kind", ["liex_transport", "liex_lie", "liex_canonical"])
+def test_streaming_positions_equal_offline_decode(kind, fish):
+    """Positions too, once both use the same bone lengths (live: the window's median)."""
+    from labpipe.predict import decode
+
+    bundle = tiny_bundle(kind, "fish")
+    feats, ctx = encode_session(bundle, fish, "s")
+    live = ModelForecaster(bundle, fish.skeleton, horizon_ms=200)
+    for t in range(60):
+        live.push(fish.keypoints[t])
+    fc = live.forecast()
+    pos = ctx["positions"][48:60]  # the window the live lengths come from
+    ctx["positions"] = np.concatenate([pos] * 5)  # same median, and decode reads the last root from [last]
+    last = np.array([len(ctx["positions"]) - 1])
+    if kind == "liex_canonical":
+        ctx["yaw"] = np.concatenate([ctx["yaw"][48:60]] * 5)
+    ref = decode(bundle, live.last_features[None].astype(np.float64), ctx, last, fish)[0]
+    np.testing.assert_allclose(fc, ref, atol=1e-6)
 
 
 def test_decoded_forecast_keeps_bone_lengths_and_root(mouse):

@@ -190,6 +190,80 @@ class _LiexCodec:
         self.lengths.reset()
 
 
+class _CanonicalCodec(_LiexCodec):
+    """The ``liex_canonical`` features, one frame at a time (:mod:`labpipe.predict`).
+
+    Per frame, from that frame only: the first bone's yaw and pitch, and the
+    transport rotations of the other bones in the frame's own heading frame
+    (:func:`labpipe.protocols.liex.canonical_frame_features`). The yaw is
+    unwrapped as it arrives (the previous unwrapped yaw plus the wrapped
+    step, which is what ``np.unwrap`` does over a sequence) and kept in
+    float64 beside the float32 features; a forecast makes it relative to the
+    newest frame (one subtraction over the window), and decoding adds the
+    newest yaw back.
+    """
+
+    def __init__(self, species: str, n_ind: int, n_joints: int, t_in: int) -> None:
+        super().__init__("liex_transport", species, n_ind, n_joints, t_in)
+        self.yaw = Ring(t_in, (n_ind,))
+        self._last_wrapped: NDArray[np.float64] | None = None
+        self._last_unwrapped = np.zeros(n_ind)
+
+    def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
+        from labpipe.protocols.liex import body_frames, heading_pitch
+
+        if self.raw.count == 0:
+            for _ in range(self.taps - 1):
+                self.raw.push(pose)
+        self.raw.push(pose)
+        smooth = self.raw.window().mean(axis=0)  # (I, J, 3)
+        self.root = smooth[:, 0].copy()
+        x = smooth - smooth[:, :1]
+        hp = heading_pitch(x)  # (I, 2)
+        frames = body_frames(hp[:, 0], hp[:, 1])  # (I, 3, 3)
+        body = np.einsum("iab,ika->ikb", frames, x)  # B^T x_k, the frame in its heading frame
+        params = np.stack([pose_params(b, self.chain, "transport") for b in body])  # (I, J, 6)
+        self.lengths.push(params[..., 3])
+        self._unwrap(hp[:, 0])
+        shape = params[:, 2:, 1:3].reshape(len(x), -1)
+        return np.concatenate([hp, shape], axis=-1)
+
+    def _unwrap(self, psi: NDArray[np.float64]) -> None:
+        if self._last_wrapped is None:
+            self._last_unwrapped = psi.copy()
+        else:
+            step = np.mod(psi - self._last_wrapped + np.pi, 2 * np.pi) - np.pi
+            # np.unwrap keeps a step of exactly +pi as +pi
+            step = np.where((step == -np.pi) & (psi - self._last_wrapped > 0), np.pi, step)
+            self._last_unwrapped = self._last_unwrapped + step
+        self._last_wrapped = psi
+        self.yaw.push(self._last_unwrapped)
+
+    def window(self, feats: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The network input: the window with its yaw made relative to the newest frame."""
+        out = feats.copy()
+        yaw = self.yaw.window()  # (T, I) float64
+        out[:, :, 0] = yaw - yaw[-1:]
+        return out
+
+    def decode(self, feats: NDArray[np.float64]) -> NDArray[np.float64]:
+        from labpipe.protocols.liex import body_frames
+
+        lengths = np.median(self.lengths.window(), axis=0)  # (I, J)
+        h, i, _ = feats.shape
+        params = np.zeros((h, i, len(self.chain.parents), 6))
+        params[:, :, 2:, 1:3] = feats[..., 2:].reshape(h, i, -1, 2)
+        params[:, :, 1:, 3] = lengths[None, :, 1:]
+        body = params_positions(params, self.chain)  # (H, I, J, 3), first bone on +x
+        frames = body_frames(feats[..., 0] + self._last_unwrapped[None], feats[..., 1])  # (H, I, 3, 3)
+        return np.einsum("hiab,hikb->hika", frames, body) + self.root[None, :, None, :]
+
+    def reset(self) -> None:
+        super().reset()
+        self.yaw.reset()
+        self._last_wrapped = None
+
+
 class _SessionLieCodec:
     """The ``session_lie`` features (:mod:`labpipe.features`), one frame at a time.
 
@@ -235,6 +309,8 @@ class _SessionLieCodec:
 
 def _codec(bundle: Bundle, skeleton: Skeleton, n_ind: int, t_in: int, source: str):
     kind = bundle.features.get("kind")
+    if kind == "liex_canonical":
+        return _CanonicalCodec(bundle.features["species"], n_ind, skeleton.n_joints, t_in)
     if kind in ("liex_lie", "liex_transport"):
         return _LiexCodec(kind, bundle.features["species"], n_ind, skeleton.n_joints, t_in)
     if kind == "session_lie":
@@ -297,7 +373,10 @@ class ModelForecaster:
         """``(H, I, J, D)`` poses at ``horizon_s`` after the newest pose, or ``None`` (module docstring)."""
         if self.feats is None or self.complete.run < self.t_in:
             return None
-        window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(self.feats.window(), 0, 1)))  # (I, T, F)
+        win = self.feats.window()  # (T, I, F)
+        if hasattr(self.codec, "window"):  # window-relative features
+            win = self.codec.window(win)
+        window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(win, 0, 1)))  # (I, T, F)
         with torch.inference_mode():
             pred = self.model(window, self.horizon).numpy()  # (I, H, F)
         self.last_features = np.swapaxes(pred, 0, 1)  # (H, I, F), the model's own outputs
