@@ -128,6 +128,12 @@ def animals(train_missing: bool) -> str:
         for kind in ("zero_velocity", "constant_velocity", "kalman"):
             model = build_model(kind, input_size=base_data.input_size)
             results[kind] = evaluate_model(model, base_data, 50, t_out)[species]
+        canonical = EXPERIMENTS / f"{species}_hmr_canonical.toml"
+        if canonical.exists():  # the same extrapolators in the smooth canonical features: stronger baselines
+            can_data = build_data(load_experiment(canonical))
+            for kind in ("constant_velocity", "kalman"):
+                model = build_model(kind, input_size=can_data.input_size)
+                results[f"{kind} (canonical)"] = evaluate_model(model, can_data, 50, t_out)[species]
         trained = []
         for path in sorted(EXPERIMENTS.glob(f"{species}_*.toml")):
             exp = load_experiment(path)
@@ -153,6 +159,12 @@ def animals(train_missing: bool) -> str:
             format_table(results, base_data.fps, "reference", title="the reference's Table 2 metric (rad)", paper=paper), "",
         ]
     parts.append(
+        "Rows: `zero_velocity`, `constant_velocity` and `kalman` extrapolate the reference's vector (lie features); "
+        "zero-velocity is the same forecast in every feature space. `constant_velocity (canonical)` and "
+        "`kalman (canonical)` extrapolate the heading-canonical features instead (unwrapped yaw, pitch, body "
+        "shape in the heading frame), where velocities do not jump, and are much stronger at short horizons. "
+        "Validation for every trained row comes from held-out blocks of the training subjects, never the test "
+        "subject.\n\n"
         "The reference metric: per window, the L2 norm over joints 2..J-2 (dims 6..D-1 whose std over the "
         "window exceeds 1e-4) of the difference of the reference's local rotation vectors, in radians, "
         "averaged over the 8 windows (hmr-reference.md section 7). It leaves out the first two joints and "

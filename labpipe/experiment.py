@@ -39,6 +39,7 @@ Schema (documented with examples in ``docs/experiments.md``)::
     clip_norm = 5.0            # gradient clipping, applied (the reference computes it and drops it)
     weight_decay = 0.0         # decoupled weight decay (AdamW); 0 is plain Adam
     augment_mirror = false     # mirror half of each batch left-right (liex canonical features)
+    augment_speed = []         # [low, high]: play each training window at a random speed (log-uniform)
 
 Validation windows always come from the training subjects (held-out
 blocks or the tail of each training sequence), never from the test subject: the
@@ -77,6 +78,7 @@ class Training:
     clip_norm: float = 5.0
     weight_decay: float = 0.0
     augment_mirror: bool = False
+    augment_speed: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -137,6 +139,8 @@ def _fields(cls: type, table: dict[str, Any], section: str, path: Path) -> Any:
         want = type(allowed[k].default)
         if want is float and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
+        if want is tuple and isinstance(v, list):
+            v = tuple(v)
         if not isinstance(v, want) or isinstance(v, bool) != (want is bool):
             raise InputError(path, f"[{section}] {k} must be a {want.__name__}, found {v!r}")
         values[k] = v
@@ -160,6 +164,10 @@ def _parse(raw: dict[str, Any], path: Path) -> Experiment:
         raise InputError(path, f"[model] kind must be one of {', '.join(MODEL_KINDS)}, found {kind!r}")
     windows = _fields(Windows, _table(raw, "windows", path), "windows", path)
     training = _fields(Training, _table(raw, "training", path), "training", path)
+    sp = training.augment_speed
+    if sp and (len(sp) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in sp)
+               or sp[0] > sp[1]):
+        raise InputError(path, f"[training] augment_speed must be [low, high] with 0 < low <= high, found {sp!r}")
     if training.loss not in LOSSES:
         raise InputError(path, f"[training] loss must be one of {', '.join(LOSSES)}, found {training.loss!r}")
     if windows.input < 2 or windows.output < 1 or windows.test_output < 1:

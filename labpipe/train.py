@@ -11,7 +11,9 @@ The loop (``train``):
 * protocols whose features are window-relative (``ForecastData.window_transform``,
   the Lie-X ``canonical`` features) make every drawn window relative to its
   last observed frame; ``augment_mirror = true`` mirrors a random half of
-  each batch left-right (``ForecastData.mirror_signs``);
+  each batch left-right (``ForecastData.mirror_signs``); ``augment_speed =
+  [low, high]`` plays each training window at a random speed
+  (:func:`sample_windows_rescaled`);
 * ``loss = "position"`` is the mean per-joint Euclidean distance of the
   forward kinematics of prediction and truth (``ForecastData.positions_torch``,
   in units of the mean bone length), so the training loss and the early
@@ -91,6 +93,40 @@ def sample_windows(
     return out
 
 
+def sample_windows_rescaled(
+    sequences: list[np.ndarray], length: int, count: int, rng: np.random.Generator, speeds: tuple[float, float]
+) -> np.ndarray:
+    """Like :func:`sample_windows`, but each window is played at a random speed (time-scale augmentation).
+
+    A speed ``s`` is drawn log-uniformly from ``speeds`` (``s < 1`` slows
+    the motion down); the window covers ``(length - 1) s`` frames of a
+    sequence long enough for it, read at ``length`` evenly spaced times by
+    linear interpolation between neighbouring frames. Meant for smooth
+    features (canonical, transport, positions), not for the reference's
+    vector, which jumps by up to pi. Where no sequence is long enough for
+    the drawn speed, the window keeps speed 1.
+    """
+    lo, hi = float(speeds[0]), float(speeds[1])
+    if not 0 < lo <= hi:
+        raise LabpipeError(f"augment_speed must be two speeds 0 < low <= high, got {speeds}")
+    lens = np.array([len(s) for s in sequences])
+    out = np.empty((count, length, sequences[0].shape[1]), dtype=np.float32)
+    for k in range(count):  # loop over the batch's windows
+        speed = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        span = (length - 1) * speed
+        usable = np.flatnonzero(lens >= np.floor(span) + 2)
+        if len(usable) == 0:
+            out[k] = sample_windows(sequences, length, 1, rng)[0]
+            continue
+        seq = sequences[int(usable[rng.integers(0, len(usable))])]
+        start = rng.random() * (len(seq) - 1 - span)
+        t = start + speed * np.arange(length)
+        i = np.minimum(np.floor(t).astype(np.int64), len(seq) - 2)
+        frac = (t - i)[:, None]
+        out[k] = (1 - frac) * seq[i] + frac * seq[i + 1]
+    return out
+
+
 def _loss(kind: str, pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None,
           positions: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
     if kind == "position":
@@ -167,7 +203,11 @@ def train(
         model.train()
         running = 0.0
         for it in range(cfg.iterations_per_epoch):
-            drawn = prepare(sample_windows(data.train, t_in + t_out, cfg.batch_size, rng), t_in)
+            if cfg.augment_speed:
+                drawn = sample_windows_rescaled(data.train, t_in + t_out, cfg.batch_size, rng, tuple(cfg.augment_speed))
+            else:
+                drawn = sample_windows(data.train, t_in + t_out, cfg.batch_size, rng)
+            drawn = prepare(drawn, t_in)
             batch = torch.from_numpy(np.ascontiguousarray(drawn, dtype=np.float32)).to(dev)
             if mirror is not None:
                 flip = torch.from_numpy(rng.random(cfg.batch_size) < 0.5).to(dev)

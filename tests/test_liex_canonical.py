@@ -154,3 +154,29 @@ def test_position_loss_needs_a_decoder():
 
     with pytest.raises(LabpipeError, match="position"):
         _loss("position", torch.zeros(1, 2, 3), torch.zeros(1, 2, 3))
+
+
+def test_speed_augmentation_resamples_linearly():
+    from labpipe.train import sample_windows_rescaled
+
+    rng = np.random.default_rng(0)
+    seq = np.arange(300, dtype=np.float32)[:, None] * np.ones((1, 2), np.float32)
+    w = sample_windows_rescaled([seq], 40, 50, rng, (0.5, 2.0))
+    steps = np.diff(w[..., 0], axis=1)
+    assert w.shape == (50, 40, 2)
+    np.testing.assert_allclose(steps, steps[:, :1].repeat(39, 1), atol=1e-3)  # one speed per window
+    assert 0.5 - 1e-4 <= steps.min() and steps.max() <= 2.0 + 1e-4 and steps.min() < 0.8 and steps.max() > 1.3
+    assert w.min() >= 0 and w.max() <= 299
+    # sequences too short for a fast window keep speed 1
+    short = sample_windows_rescaled([seq[:45]], 40, 5, rng, (3.0, 3.0))
+    np.testing.assert_allclose(np.diff(short[..., 0], axis=1), 1.0)
+
+
+def test_augment_speed_is_checked(tmp_path: Path):
+    from labpipe.errors import InputError
+    from labpipe.experiment import load_experiment
+
+    p = _canonical_experiment(tmp_path, tmp_path)
+    assert load_experiment(p, {"training.augment_speed": [0.5, 2]}).training.augment_speed == (0.5, 2)
+    with pytest.raises(InputError, match="augment_speed"):
+        load_experiment(p, {"training.augment_speed": [2.0, 0.5]})
