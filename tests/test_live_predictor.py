@@ -149,3 +149,17 @@ def test_observed_forecaster_repeats_the_pose(mouse):
     fc = live.forecast()
     assert fc.shape == (3,) + mouse.keypoints[3].shape
     np.testing.assert_array_equal(fc[2], mouse.keypoints[3])
+
+
+@pytest.mark.parametrize("window", [1, 3])
+def test_hmr_cached_frame_terms_give_the_same_forecast(window):
+    torch.manual_seed(1)
+    model = build_model("hmr", input_size=6, hidden_size=12, context_window=window).eval()
+    x = torch.randn(2, 15, 6)
+    with torch.no_grad():
+        ref = model(x, 6)
+        terms = torch.cat([model.frame_terms(x[:, k : k + 1]) for k in range(14)], dim=1)  # one frame at a time
+        got = model.forward_terms(terms, x[:, -1], 6)
+    torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
+    with pytest.raises(RuntimeError, match="eval"):
+        model.train().frame_terms(x)

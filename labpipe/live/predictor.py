@@ -208,6 +208,7 @@ class _CanonicalCodec(_LiexCodec):
         self.yaw = Ring(t_in, (n_ind,))
         self._last_wrapped: NDArray[np.float64] | None = None
         self._last_unwrapped = np.zeros(n_ind)
+        self.anchor = np.zeros(n_ind)
 
     def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
         from labpipe.protocols.liex import body_frames, heading_pitch
@@ -231,6 +232,7 @@ class _CanonicalCodec(_LiexCodec):
     def _unwrap(self, psi: NDArray[np.float64]) -> None:
         if self._last_wrapped is None:
             self._last_unwrapped = psi.copy()
+            self.anchor = psi.copy()  # cached model terms hold the yaw relative to this
         else:
             step = np.mod(psi - self._last_wrapped + np.pi, 2 * np.pi) - np.pi
             # np.unwrap keeps a step of exactly +pi as +pi
@@ -360,14 +362,32 @@ class ModelForecaster:
         self.feats: Ring | None = None
         self.last_features: NDArray[np.float32] | None = None
         self.complete = _CompleteCounter()
+        # HMR: per-frame encoder terms cached as frames arrive (HMR.frame_terms)
+        self.cache_terms = hasattr(self.model, "frame_terms")
+        self.terms: Ring | None = None
+        if self.cache_terms and isinstance(self.codec, _CanonicalCodec):
+            with torch.inference_mode():
+                unit = torch.zeros(2, 1, self.model.input_size)
+                unit[0, 0, 0] = 1.0
+                t = self.model.frame_terms(unit)[:, 0]
+            self._yaw_terms = (t[0] - t[1]).numpy()  # d terms / d yaw: the linear part along the yaw input
 
     def push(self, pose: NDArray[np.float64]) -> None:
-        """Add the newest pose ``(I, J, D)``; its features are computed here, once."""
+        """Add the newest pose ``(I, J, D)``; its features (and the model's per-frame terms) are computed here, once."""
         self.complete.update(pose)
         f = self.codec.encode(pose)
         if self.feats is None:
             self.feats = Ring(self.t_in, f.shape, np.float32)
         self.feats.push(f)
+        if self.cache_terms:
+            row = f.astype(np.float64)
+            if isinstance(self.codec, _CanonicalCodec):
+                row[:, 0] = self.codec.yaw.last()[0] - self.codec.anchor  # window-relative later, by a shift
+            with torch.inference_mode():
+                t = self.model.frame_terms(torch.from_numpy(row.astype(np.float32))[:, None])[:, 0].numpy()
+            if self.terms is None:
+                self.terms = Ring(self.t_in, t.shape, np.float32)
+            self.terms.push(t)
 
     def forecast(self) -> NDArray[np.float64] | None:
         """``(H, I, J, D)`` poses at ``horizon_s`` after the newest pose, or ``None`` (module docstring)."""
@@ -376,15 +396,26 @@ class ModelForecaster:
         win = self.feats.window()  # (T, I, F)
         if hasattr(self.codec, "window"):  # window-relative features
             win = self.codec.window(win)
-        window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(win, 0, 1)))  # (I, T, F)
         with torch.inference_mode():
-            pred = self.model(window, self.horizon).numpy()  # (I, H, F)
+            if self.cache_terms:
+                terms = np.swapaxes(self.terms.window()[:-1], 0, 1)  # (I, T - 1, 30 H)
+                if isinstance(self.codec, _CanonicalCodec):
+                    # the model sees yaw - newest yaw: terms are affine in the input, so shift them
+                    shift = (self.codec.yaw.last()[0] - self.codec.anchor).astype(np.float32)  # (I,)
+                    terms = terms - shift[:, None, None] * self._yaw_terms
+                last = torch.from_numpy(np.ascontiguousarray(win[-1]))  # (I, F)
+                pred = self.model.forward_terms(torch.from_numpy(np.ascontiguousarray(terms)), last,
+                                                self.horizon).numpy()
+            else:
+                window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(win, 0, 1)))  # (I, T, F)
+                pred = self.model(window, self.horizon).numpy()  # (I, H, F)
         self.last_features = np.swapaxes(pred, 0, 1)  # (H, I, F), the model's own outputs
         return self.codec.decode(self.last_features.astype(np.float64))
 
     def reset(self) -> None:
         self.codec.reset()
         self.feats = None
+        self.terms = None
         self.complete = _CompleteCounter()
 
 
@@ -432,7 +463,7 @@ class KalmanForecaster:
         if self.positions is None or self.complete.run < self.t_in:
             return None
         win = self.positions.window()  # (T, I, J, D)
-        return np.tensordot(self.weights, win, axes=(1, 0))  # (H, I, J, D)
+        return (self.weights @ win.reshape(self.t_in, -1)).reshape((self.horizon,) + win.shape[1:])  # (H, I, J, D)
 
     def reset(self) -> None:
         self.positions = None

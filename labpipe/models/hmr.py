@@ -288,6 +288,46 @@ class HMR(Forecaster):
     def _softmax_in(self, pre: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(pre) if self.softmax_input == "gate" else pre
 
+    def frame_terms(self, frames: torch.Tensor) -> torch.Tensor:
+        """Everything of the encoder that depends on one frame alone (evaluation mode).
+
+        With dropout off, the embedding ``e_k``, the input term
+        ``X e_k + b``, the global gate term ``U_fk e_k + b_fk`` and the first
+        step's recurrent products ``W_self e_k``, ``W_left e_k``,
+        ``W_right e_k`` (``h^0 = e``, and a neighbour sum of products is the
+        product of the neighbour sum) are fixed per frame. A live loop
+        computes them once per frame as it arrives and hands the window of
+        them to :meth:`encode_terms`, which then skips the first step's
+        ``3H x 7H`` product over all frames (about a third of the encoder's
+        arithmetic at ``N = 3``).
+
+        Parameters
+        ----------
+        frames : Tensor
+            ``(B, K, D)``.
+
+        Returns
+        -------
+        Tensor
+            ``(B, K, 30 H)``: ``[e, X e + b, U_fk e + b_fk, W_self e, W_left e, W_right e]``.
+        """
+        if self.training:
+            raise RuntimeError("frame_terms caches evaluation-mode terms; call model.eval() first")
+        hd = self.hidden_size
+        e = self.embed(frames)
+        w_self, w_left, w_right = self.local_h.split(hd, dim=1)  # (7H, H) blocks of W_γ
+        return torch.cat([e, self.local_x(e), self.global_frame(e), F.linear(e, w_self),
+                          F.linear(e, w_left), F.linear(e, w_right)], dim=-1)
+
+    def encode_terms(self, terms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`encode` from a window of :meth:`frame_terms`, ``(B, K, 30 H)``; the same result."""
+        hd = self.hidden_size
+        sizes = [hd, _N_LOCAL * hd, hd, _N_LOCAL * hd, _N_LOCAL * hd, _N_LOCAL * hd]
+        e, x_term, fk0, w_self, w_left, w_right = terms.split(sizes, dim=-1)
+        left, _ = neighbour_sums(w_left, self.context_window)
+        _, right = neighbour_sums(w_right, self.context_window)
+        return self._refine(e, x_term, first=(w_self + left + right, fk0))
+
     def encode(
         self, frames: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -305,12 +345,23 @@ class HMR(Forecaster):
         g, c_g : Tensor
             ``(B, H)`` final global hidden and cell states ``g^N, c_g^N``.
         """
-        hd = self.hidden_size
-        k = frames.shape[1]
-        if k < 1:
+        if frames.shape[1] < 1:
             raise ValueError("the HMR encoder needs at least one frame")
         e = self.drop(self.embed(frames))  # (B, K, H)
-        x_term = self.local_x(e)  # (B, K, 7H), constant over steps
+        return self._refine(e, self.local_x(e))
+
+    def _refine(
+        self, e: torch.Tensor, x_term: torch.Tensor,
+        first: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The ``N`` recurrent steps from the embedded frames ``e`` and their input term.
+
+        ``first``, if given, holds the first step's recurrent term
+        ``W ξ_k`` and global gate term ``U_fk h_k + b_fk`` computed ahead
+        (:meth:`encode_terms`).
+        """
+        hd = self.hidden_size
+        k = e.shape[1]
         h, c = e, e
         g, cg = h.mean(dim=1), c.mean(dim=1)  # (B, H)
         for step in range(self.recurrent_steps):
@@ -322,8 +373,12 @@ class HMR(Forecaster):
             z_local, z_global = z[:, : _N_LOCAL * hd], z[:, _N_LOCAL * hd :]
 
             # ---- frame (local) update, all K frames at once
-            xi = torch.cat([h, h_left, h_right], dim=-1)  # (B, K, 3H)
-            pre = F.linear(xi, self.local_h) + (x_term + z_local.unsqueeze(1))  # (B, K, 7H)
+            if step == 0 and first is not None:
+                recurrent = first[0]
+            else:
+                xi = torch.cat([h, h_left, h_right], dim=-1)  # (B, K, 3H)
+                recurrent = F.linear(xi, self.local_h)
+            pre = recurrent + (x_term + z_local.unsqueeze(1))  # (B, K, 7H)
             gates = torch.sigmoid(pre[..., : (_N_MIX + 1) * hd])  # f, l, r, q, i, o
             if self.local_gate_softmax:
                 b_, k_ = pre.shape[:2]
@@ -342,7 +397,8 @@ class HMR(Forecaster):
 
             # ---- global (sequence-level) update from the step n-1 states
             # z_global holds Z g for [f̂_k, f̂_g, o_g], H columns each.
-            fk_pre = self.global_frame(h) + z_global[:, :hd].unsqueeze(1)  # (B, K, H)
+            frame_gate = first[1] if step == 0 and first is not None else self.global_frame(h)
+            fk_pre = frame_gate + z_global[:, :hd].unsqueeze(1)  # (B, K, H)
             fg_og = self.global_mean(h.mean(dim=1)) + z_global[:, hd:]  # (B, 2H)
             fg_pre, og_pre = fg_og.chunk(2, dim=-1)
             weights = torch.softmax(
@@ -377,9 +433,19 @@ class HMR(Forecaster):
         if horizon == 0:
             return observed.new_zeros(b, 0, self.input_size)
         h, c, g, cg = self.encode(observed[:, :-1])
+        return self._decode(h, c, g, cg, observed[:, -1], horizon)
+
+    def forward_terms(self, terms: torch.Tensor, last: torch.Tensor, horizon: int) -> torch.Tensor:
+        """:meth:`forward` from cached :meth:`frame_terms` of the encoder frames and the last frame ``(B, D)``."""
+        h, c, g, cg = self.encode_terms(terms)
+        return self._decode(h, c, g, cg, last, horizon)
+
+    def _decode(self, h: torch.Tensor, c: torch.Tensor, g: torch.Tensor, cg: torch.Tensor,
+                last: torch.Tensor, horizon: int) -> torch.Tensor:
+        """The residual LSTM decoder from the encoder's final states; ``last`` is the newest frame."""
         # Layer 1 starts from the mean frame state, layers 2..L from the global state.
         state = [(h.mean(dim=1), c.mean(dim=1))] + [(g, cg)] * (self.decoder_layers - 1)
-        y = observed[:, -1]  # (B, D)
+        y = last  # (B, D)
         preds = []
         for _ in range(horizon):
             inp = y
