@@ -672,5 +672,67 @@ def live_cmd(rig_file: Path, model_dir: Path | None, predictor: str, replay: Pat
     run_live(rig_file, opts, echo=click.echo)
 
 
+class _BatchProgress:
+    """One stderr line over sessions with failures counted live; failures also as their own lines."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, done: int, total: int, failed: int, session: str, error: str | None) -> None:
+        if self.quiet:
+            return
+        if error:
+            click.echo(("\r" if self.tty else "") + f"failed: {session}: {error}", err=True)
+        if self.tty:
+            width = 30
+            bar = "#" * (width * done // max(total, 1))
+            click.echo(f"\r[{bar:<{width}}] {done}/{total} sessions, {failed} failed ", err=True,
+                       nl=done == total)
+
+
+@main.command("batch")
+@click.argument("batch_file", metavar="BATCH.toml", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), help="Output folder (default: the file's output, else runs/<name>).")
+@click.option("--workers", type=click.IntRange(min=1), help="Local worker processes (default: one per core).")
+@click.option("--scheduler", metavar="ADDRESS", help="Run on this Dask scheduler (tcp://host:8786) instead; needs labpipe[cluster].")
+@click.option("--stages", help="Comma-separated subset of the file's stages to run, e.g. ingest,clean.")
+@click.option("--retry-failed", is_flag=True, help="Run again stages that failed before on the same inputs.")
+@click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE", help="Override a [batch] value, e.g. fit.frames=reference.")
+@click.option("--quiet", is_flag=True, help="No progress line.")
+@_fail_cleanly
+def batch_cmd(batch_file: Path, output: Path | None, workers: int | None, scheduler: str | None, stages: str | None,
+              retry_failed: bool, overrides: tuple[str, ...], quiet: bool) -> None:
+    """Run many sessions through the pipeline: resumable, incremental, in parallel.
+
+    Finds the sessions a batch file names (globs or a session table), runs
+    the chosen stages (ingest, clean, lift, fit, train, predict, evaluate)
+    for each, and writes sessions/<id>/<stage>.* beside manifest.json and
+    report.md. A rerun skips every stage whose inputs, parameters and
+    labpipe version are unchanged. A failing session fails alone; the exit
+    status is 1 if any failed.
+
+    \b
+    Example:
+      labpipe batch benchmarks/experiments/batch_liex.toml -o runs/batch_liex
+      labpipe batch nightly.toml --workers 2 --set fit.frames=reference
+      labpipe batch nightly.toml --scheduler tcp://10.0.0.5:8786 --retry-failed
+    """
+    from labpipe.batch import load_batch, run_batch
+    from labpipe.batch.report import REPORT, format_summary
+
+    only = tuple(s.strip() for s in stages.split(",") if s.strip()) if stages else None
+    spec = load_batch(batch_file, _parse_overrides(overrides), output=output, stages=only)
+    summary = run_batch(spec, workers=workers, scheduler=scheduler, retry_failed=retry_failed,
+                        progress=_BatchProgress(quiet))
+    click.echo(format_summary(summary))
+    report = spec.output / REPORT
+    failed = summary.counts["failed"] + sum(r.failed for r in summary.models.values())
+    if failed:
+        raise LabpipeError(f"{failed} of {len(summary.results) + len(summary.models)} sessions or models failed; "
+                           f"errors in {report}")
+    click.echo(f"{report}: written")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
