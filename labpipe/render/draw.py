@@ -1,0 +1,248 @@
+"""Drawing skeletons, forecasts and trigger regions onto frames with OpenCV.
+
+Frames are OpenCV images: ``(height, width, 3)`` uint8 in **BGR** order,
+origin at the top-left pixel, modified in place. Points come in as float
+pixels ``(..., 2)`` (see :mod:`labpipe.render.views`); they are drawn with
+OpenCV's sub-pixel ``shift`` (:data:`SHIFT` fractional bits), so a joint
+lands within 1/16 px of where it projects.
+
+Speed: every bone of a skeleton is one segment of a single
+``cv2.polylines`` call, and every joint a zero-length segment of a second
+one (a thick zero-length line is a filled disc): two calls per pose, no
+per-joint Python work beyond building one small integer array. A faded
+forecast pose is blended only inside the bounding box of what it covers,
+never over the whole frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from labpipe.live.rules import BoxRegion, CircleRegion, PolygonRegion, SphereRegion
+
+Array = NDArray[np.float64]
+BGR = tuple[int, int, int]
+
+#: Fractional bits of the fixed-point coordinates given to OpenCV.
+SHIFT = 4
+_ONE = float(1 << SHIFT)
+
+
+@dataclass(frozen=True)
+class Style:
+    """Colours (BGR) and sizes (px) of an overlay.
+
+    The defaults are saturated, far-apart colours so that a lossy codec
+    (mp4v's 4:2:0 chroma) keeps them distinguishable: observed skeleton
+    green, forecast magenta, regions cyan.
+
+    Attributes
+    ----------
+    observed, predicted, region, text
+        Colours, BGR.
+    background
+        Canvas colour when there is no video.
+    bone_px, joint_px
+        Line thickness of bones and diameter of joint discs.
+    ghosts
+        At most this many forecast steps are drawn, evenly spread over the
+        horizon and always including its last step.
+    fade_to
+        Opacity of the farthest forecast step (the nearest is opaque):
+        the forecast fades along its horizon.
+    label
+        Whether to write time and frame number in the top-left corner.
+    """
+
+    observed: BGR = (0, 230, 0)
+    predicted: BGR = (230, 0, 230)
+    region: BGR = (230, 200, 0)
+    text: BGR = (255, 255, 255)
+    background: BGR = (40, 40, 40)
+    bone_px: int = 3
+    joint_px: int = 9
+    ghosts: int = 5
+    fade_to: float = 0.25
+    label: bool = True
+
+
+def _fixed(points: Array) -> NDArray[np.int32]:
+    """Float pixels -> OpenCV fixed-point int32 (``SHIFT`` fractional bits)."""
+    return np.rint(points * _ONE).astype(np.int32)
+
+
+def bone_segments(pixels: Array, bones: NDArray[np.int64]) -> NDArray[np.int32]:
+    """Segments ``(B', 2, 2)`` (fixed point) of the bones whose two ends are finite.
+
+    Parameters
+    ----------
+    pixels : (J, 2)
+        One pose in float pixels, NaN for missing joints.
+    bones : (B, 2)
+        ``(parent, child)`` joint indices.
+    """
+    seg = pixels[bones]  # (B, 2, 2)
+    ok = np.isfinite(seg).all(axis=(1, 2)) & (np.abs(seg) < 1e6).all(axis=(1, 2))
+    return _fixed(seg[ok])
+
+
+def joint_discs(pixels: Array) -> NDArray[np.int32]:
+    """Zero-length segments ``(J', 2, 2)`` (fixed point) at the finite joints."""
+    ok = np.isfinite(pixels).all(axis=1) & (np.abs(pixels) < 1e6).all(axis=1)
+    p = _fixed(pixels[ok])
+    return np.stack([p, p], axis=1)
+
+
+def draw_pose(frame: NDArray[np.uint8], pixels: Array, bones: NDArray[np.int64], color: BGR,
+              bone_px: int, joint_px: int) -> None:
+    """Draw one pose (bones, then joint discs on top) into ``frame``, in place."""
+    seg = bone_segments(pixels, bones)
+    if len(seg):
+        cv2.polylines(frame, seg, False, color, bone_px, cv2.LINE_8, SHIFT)
+    discs = joint_discs(pixels)
+    if len(discs) and joint_px > 0:
+        cv2.polylines(frame, discs, False, color, joint_px, cv2.LINE_8, SHIFT)
+
+
+def ghost_steps(horizon: int, ghosts: int) -> NDArray[np.int64]:
+    """Indices of the forecast steps to draw: ``ghosts`` evenly spread, the last included."""
+    n = max(1, min(ghosts, horizon))
+    return np.unique(np.rint(np.linspace(horizon / n - 1, horizon - 1, n)).astype(np.int64))
+
+
+def draw_forecast(frame: NDArray[np.uint8], steps: Array, bones: NDArray[np.int64], style: Style) -> None:
+    """Draw forecast poses ``(S, J, 2)`` (nearest first), fading with their horizon.
+
+    The farthest step is blended at opacity ``style.fade_to``, the nearest
+    drawn opaque, the others in between; farther steps are drawn first so
+    nearer ones stay on top. Blending touches only the bounding box of
+    the poses (plus the line width).
+    """
+    finite = steps[np.isfinite(steps).all(axis=-1)]
+    if finite.size == 0:
+        return
+    h, w = frame.shape[:2]
+    pad = max(style.bone_px, style.joint_px) + 2
+    x0, y0 = np.floor(finite.min(axis=0)).astype(int) - pad
+    x1, y1 = np.ceil(finite.max(axis=0)).astype(int) + pad
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x0 >= x1 or y0 >= y1:
+        return
+    roi = frame[y0:y1, x0:x1]
+    offset = np.array([x0, y0], dtype=np.float64)
+    n = len(steps)
+    for k in range(n - 1, -1, -1):
+        alpha = 1.0 if n == 1 else 1.0 - (1.0 - style.fade_to) * k / (n - 1)
+        local = steps[k] - offset
+        if alpha >= 1.0:
+            draw_pose(roi, local, bones, style.predicted, style.bone_px, style.joint_px)
+            continue
+        layer = roi.copy()
+        draw_pose(layer, local, bones, style.predicted, style.bone_px, style.joint_px)
+        cv2.addWeighted(layer, alpha, roi, 1.0 - alpha, 0.0, dst=roi)
+
+
+def draw_label(frame: NDArray[np.uint8], text: str, color: BGR) -> None:
+    """Write ``text`` in the top-left corner, on a dark band so it reads on any video."""
+    scale = max(0.4, frame.shape[0] / 1400.0)
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(frame, (0, 0), (tw + 12, th + base + 10), (0, 0, 0), -1)
+    cv2.putText(frame, text, (6, th + 5), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+
+
+def draw_outlines(frame: NDArray[np.uint8], outlines: Sequence[NDArray[np.int32]], color: BGR,
+                  thickness: int = 2) -> None:
+    """Draw precomputed closed outlines (fixed point, see :func:`region_outlines`) in one call."""
+    if outlines:
+        cv2.polylines(frame, list(outlines), True, color, thickness, cv2.LINE_AA, SHIFT)
+
+
+def region_outlines(regions, project, plane: Array | None = None, samples: int = 64) -> list[NDArray[np.int32]]:
+    """Closed pixel outlines (fixed point) of a rig's regions, computed once per video.
+
+    Parameters
+    ----------
+    regions
+        :class:`~labpipe.live.rules.Region` objects (polygon, circle on two
+        axes; sphere, box in 3-D), in session units.
+    project
+        A projector (:mod:`labpipe.render.views`): session points -> pixels.
+    plane : (D,)
+        Where a 2-D region is drawn along the axis it leaves free (a polygon
+        on ``xy`` is a prism along ``z``): the session's median position,
+        so the outline sits on the floor the animal walks on. ``None``: 0.
+    samples
+        Points per circle; straight edges are subdivided too, so lens
+        distortion bends them as the camera sees them.
+
+    Returns
+    -------
+    list of (n, 1, 2) int32
+        One or more outlines per region (a box gives its 12 edges' worth
+        as 6 faces, a sphere 3 great circles), off-image parts kept (OpenCV
+        clips them).
+    """
+    out: list[NDArray[np.int32]] = []
+    for region in regions:
+        for loop in _region_loops(region, plane, samples):
+            px = project(loop)
+            px = px[np.isfinite(px).all(axis=1)]
+            if len(px) >= 2:
+                out.append(_fixed(px).reshape(-1, 1, 2))
+    return out
+
+
+def _region_loops(region, plane: Array | None, samples: int) -> list[Array]:
+    """Closed loops of session points ``(n, D)`` tracing a region's boundary."""
+    dims = len(plane) if plane is not None else 3
+    if max(region.axis_index) >= dims:
+        return []  # a 3-D region over a 2-D session: nothing of it lies in the picture's plane
+    base = np.zeros(dims) if plane is None else np.asarray(plane, dtype=np.float64).copy()
+    base[~np.isfinite(base)] = 0.0
+
+    def lift(uv: Array, axes: tuple[int, ...]) -> Array:
+        pts = np.repeat(base[None], len(uv), axis=0)
+        pts[:, list(axes)] = uv
+        return pts
+
+    if isinstance(region, PolygonRegion):
+        v = np.asarray(region.vertices, dtype=np.float64)
+        return [lift(_subdivide(np.vstack([v, v[:1]]), 8)[:-1], region.axis_index)]
+    if isinstance(region, CircleRegion):
+        a = np.linspace(0.0, 2.0 * np.pi, samples, endpoint=False)
+        c = np.asarray(region.centre, dtype=np.float64)
+        uv = c + region.radius * np.stack([np.cos(a), np.sin(a)], axis=1)
+        return [lift(uv, region.axis_index)]
+    if isinstance(region, SphereRegion):
+        a = np.linspace(0.0, 2.0 * np.pi, samples, endpoint=False)
+        c, r = np.asarray(region.centre, dtype=np.float64), region.radius
+        ring = np.stack([np.cos(a), np.sin(a)], axis=1) * r
+        loops = []
+        for axes in ((0, 1), (0, 2), (1, 2)):
+            pts = np.repeat(c[None], samples, axis=0)
+            pts[:, list(axes)] += ring
+            loops.append(pts)
+        return loops
+    if isinstance(region, BoxRegion):
+        lo, hi = np.asarray(region.lo, dtype=np.float64), np.asarray(region.hi, dtype=np.float64)
+        corners = lambda idx: np.array([[hi[k] if b else lo[k] for k, b in enumerate(bits)] for bits in idx])  # noqa: E731
+        faces = [((0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)), ((0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)),
+                 ((0, 0, 0), (0, 0, 1), (0, 1, 1), (0, 1, 0)), ((1, 0, 0), (1, 0, 1), (1, 1, 1), (1, 1, 0))]
+        loops = []
+        for face in faces:
+            c = corners(face)
+            loops.append(_subdivide(np.vstack([c, c[:1]]), 8)[:-1])
+        return loops
+    return []
+
+
+def _subdivide(path: Array, pieces: int) -> Array:
+    """Points along a polyline, each segment cut into ``pieces`` (end point kept)."""
+    t = np.linspace(0.0, 1.0, pieces, endpoint=False)[:, None]
+    parts = [a + t * (b - a) for a, b in zip(path[:-1], path[1:])]
+    return np.vstack([*parts, path[-1:]])
