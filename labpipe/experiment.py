@@ -40,6 +40,7 @@ Schema (documented with examples in ``docs/experiments.md``)::
     weight_decay = 0.0         # decoupled weight decay (AdamW); 0 is plain Adam
     augment_mirror = false     # mirror half of each batch left-right (liex canonical features)
     augment_speed = []         # [low, high]: play each training window at a random speed (log-uniform)
+    horizon_weighting = "none" # none | zero_velocity (position loss: each frame relative to zero-velocity's error)
 
 Validation windows always come from the training subjects (held-out
 blocks or the tail of each training sequence), never from the test subject: the
@@ -79,6 +80,7 @@ class Training:
     weight_decay: float = 0.0
     augment_mirror: bool = False
     augment_speed: tuple = ()
+    horizon_weighting: str = "none"
 
 
 @dataclass(frozen=True)
@@ -168,6 +170,9 @@ def _parse(raw: dict[str, Any], path: Path) -> Experiment:
     if sp and (len(sp) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in sp)
                or sp[0] > sp[1]):
         raise InputError(path, f"[training] augment_speed must be [low, high] with 0 < low <= high, found {sp!r}")
+    if training.horizon_weighting not in ("none", "zero_velocity"):
+        raise InputError(path, f"[training] horizon_weighting must be 'none' or 'zero_velocity', "
+                               f"found {training.horizon_weighting!r}")
     if training.loss not in LOSSES:
         raise InputError(path, f"[training] loss must be one of {', '.join(LOSSES)}, found {training.loss!r}")
     if windows.input < 2 or windows.output < 1 or windows.test_output < 1:

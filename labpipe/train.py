@@ -17,7 +17,10 @@ The loop (``train``):
 * ``loss = "position"`` is the mean per-joint Euclidean distance of the
   forward kinematics of prediction and truth (``ForecastData.positions_torch``,
   in units of the mean bone length), so the training loss and the early
-  stopping both measure what the benchmark measures;
+  stopping both measure what the benchmark measures; ``horizon_weighting =
+  "zero_velocity"`` divides each predicted frame's error by zero-velocity's
+  on the training data (:func:`zero_velocity_frame_weights`), so that every
+  horizon counts alike, as in the benchmark's columns;
 * after each epoch the loss on a fixed set of validation windows (drawn
   once, with the experiment's seed, from the held-out tails of the training
   sequences) decides the best epoch and early stopping;
@@ -134,7 +137,10 @@ def _loss(kind: str, pred: torch.Tensor, target: torch.Tensor, weights: torch.Te
             raise LabpipeError("loss 'position' needs a differentiable decoder to positions, which these features lack "
                                "(the Lie-X 'canonical' features have one)")
         d = positions(pred) - positions(target)  # (B, T, J, 3)
-        return torch.sqrt((d * d).sum(-1) + 1e-8).mean()
+        per_frame = torch.sqrt((d * d).sum(-1) + 1e-8).mean(dim=(0, 2))  # (T,)
+        if weights is not None:  # per-frame weights (horizon_weighting), mean 1
+            per_frame = per_frame * weights[: len(per_frame)]
+        return per_frame.mean()
     diff = pred - target
     if kind == "l1":
         return diff.abs().mean()
@@ -177,6 +183,10 @@ def train(
     if cfg.augment_mirror and data.mirror_signs is None:
         raise LabpipeError("augment_mirror needs mirror signs, which these features do not define")
     mirror = None if not cfg.augment_mirror else torch.as_tensor(data.mirror_signs, dtype=torch.float32, device=dev)
+    if cfg.horizon_weighting == "zero_velocity":
+        if cfg.loss != "position":
+            raise LabpipeError("horizon_weighting 'zero_velocity' weights the position loss; set loss = 'position'")
+        loss_w = zero_velocity_frame_weights(data, t_in, t_out, exp.seed + 2).to(dev)
     opt = (torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay) if cfg.weight_decay > 0
            else torch.optim.Adam(model.parameters(), lr=cfg.lr))
     rng = np.random.default_rng(exp.seed)
@@ -235,6 +245,32 @@ def train(
         best_state = model.state_dict()
     model.load_state_dict(best_state)
     return TrainResult(model.eval(), best_state, curve, best_epoch, wall, n_windows / wall if wall > 0 else 0.0)
+
+
+@torch.no_grad()
+def zero_velocity_frame_weights(data: ForecastData, t_in: int, t_out: int, seed: int, count: int = 1024) -> torch.Tensor:
+    """Per-frame weights that score every predicted frame relative to zero-velocity, (t_out,), mean 1.
+
+    ``w_h`` is proportional to ``1 / e_h``, where ``e_h`` is zero-velocity's
+    mean per-joint distance at frame ``h`` over ``count`` windows of the
+    *training* sequences (drawn with their own generator, so the training
+    draws do not change). The weighted position loss is then about the
+    mean over frames of the model's error as a fraction of zero-velocity's,
+    so frame 1 counts as much as frame 25 although its errors are some ten
+    times smaller.
+    """
+    if data.positions_torch is None:
+        raise LabpipeError("horizon weighting needs a differentiable decoder to positions")
+    rng = np.random.default_rng(seed)
+    w = sample_windows(data.train, t_in + t_out, count, rng)
+    if data.window_transform is not None:
+        w = data.window_transform(w, t_in)
+    w = torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32))
+    truth = data.positions_torch(w[:, t_in:])
+    held = data.positions_torch(w[:, t_in - 1 : t_in]).expand_as(truth)
+    e = torch.sqrt(((truth - held) ** 2).sum(-1)).mean(dim=(0, 2)).clamp_min(1e-6)  # (t_out,)
+    weights = 1.0 / e
+    return weights / weights.mean()
 
 
 @torch.no_grad()

@@ -180,3 +180,20 @@ def test_augment_speed_is_checked(tmp_path: Path):
     assert load_experiment(p, {"training.augment_speed": [0.5, 2]}).training.augment_speed == (0.5, 2)
     with pytest.raises(InputError, match="augment_speed"):
         load_experiment(p, {"training.augment_speed": [2.0, 0.5]})
+
+
+def test_zero_velocity_frame_weights_favour_early_frames(tmp_path: Path):
+    from test_train import FRAMES, synthetic_mouse
+
+    from labpipe.datasets import build_data
+    from labpipe.experiment import load_experiment
+    from labpipe.train import zero_velocity_frame_weights
+
+    root = tmp_path / "liex"
+    (root / "mouse").mkdir(parents=True)
+    for k, (name, n) in enumerate(FRAMES.items()):
+        x = synthetic_mouse(n, k).reshape(n, -1)
+        (root / "mouse" / f"{name}.txt").write_text("".join(" ".join(f"{v:.3f}" for v in r) + " \n" for r in x))
+    data = build_data(load_experiment(_canonical_experiment(tmp_path, root)))
+    w = zero_velocity_frame_weights(data, 50, 10, seed=1, count=64).numpy()
+    assert w.shape == (10,) and abs(w.mean() - 1) < 1e-5 and np.all(np.diff(w) < 0)
