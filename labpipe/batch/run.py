@@ -48,6 +48,13 @@ def _locked(folder: Path) -> Iterator[None]:
         os.close(fd)  # closing releases the lock; a killed run's lock goes with its process
 
 
+def _remove_stale_temporaries(root: Path) -> None:
+    """Temporary files a killed run left (atomic writes never renamed); safe to delete under the lock."""
+    for p in root.rglob(".*.tmp"):
+        if p.is_file():
+            p.unlink(missing_ok=True)
+
+
 def _failed_result(task: Any, exc: BaseException) -> SessionResult:
     """A task whose worker died (killed, out of memory) or could not run it at all."""
     msg = one_line(exc) or type(exc).__name__
@@ -91,6 +98,7 @@ def run_batch(spec: BatchSpec, workers: int | None = None, scheduler: Any | None
     root.mkdir(parents=True, exist_ok=True)
     summary = BatchSummary(stages=spec.stages)
     with _locked(root):
+        _remove_stale_temporaries(root)
         manifest = Manifest.load(root)
         manifest.sessions.update({s.id: s.describe() for s in spec.sessions})
         try:
