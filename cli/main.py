@@ -734,5 +734,59 @@ def batch_cmd(batch_file: Path, output: Path | None, workers: int | None, schedu
     click.echo(f"{report}: written")
 
 
+def _size(value: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT in pixels, e.g. 1280x1024, got {value!r}") from None
+    if w < 16 or h < 16:
+        raise click.BadParameter(f"canvas must be at least 16x16 px, got {value!r}")
+    return w, h
+
+
+@main.command("render")
+@click.argument("session_file", metavar="SESSION", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Video to write (.mp4 or .avi).")
+@click.option("--pred", "pred_file", type=click.Path(path_type=Path), help="Prediction file of SESSION (labpipe predict).")
+@click.option("--video", type=click.Path(path_type=Path), help="The recording the poses were tracked on.")
+@click.option("--rig", "rig_file", type=click.Path(path_type=Path), help="Rig file: regions to outline, cameras for 3-D sessions.")
+@click.option("--camera", help="Rig camera to project through (needed when the rig has several).")
+@click.option("--view", type=click.Choice(["top", "side", "front", "image"]),
+              help="Without video or camera: orthographic view (default top for 3-D, image for 2-D).")
+@click.option("--size", default="1280x1024", show_default=True, help="Canvas WIDTHxHEIGHT without video or camera.")
+@click.option("--first", type=click.IntRange(min=0), default=0, show_default=True, help="First video frame to write.")
+@click.option("--frames", "count", type=click.IntRange(min=1), help="Number of frames to write (default: all).")
+@click.option("--offset-s", type=float, default=0.0, show_default=True,
+              help="Video time (s) of the session's first frame.")
+@click.option("--individual", help="Draw only this track.")
+@_fail_cleanly
+def render_cmd(session_file: Path, output: Path, pred_file: Path | None, video: Path | None, rig_file: Path | None,
+               camera: str | None, view: str | None, size: str, first: int, count: int | None, offset_s: float,
+               individual: str | None) -> None:
+    """Draw the observed and the forecast skeleton on the recording's video, or on a canvas.
+
+    The observed skeleton is green, the forecast magenta, fading along its
+    horizon; the rig's trigger regions are outlined in cyan. 3-D sessions
+    are projected through the rig's camera; without a video they are drawn
+    from an orthographic view scaled to fit. Video frame i is matched to
+    the session frame recorded at i / fps (docs/report.md); a video at
+    another frame rate, or shorter than the session, is refused.
+
+    \b
+    Example:
+      labpipe render mouse.h5 --pred mouse_pred.h5 --rig rigs/examples/mouse_region.toml -o mouse.mp4
+      labpipe render dlc.h5 --video m3v1.mp4 -o overlay.mp4
+    """
+    from labpipe.render import RenderRequest, render_files
+
+    req = RenderRequest(session=session_file, output=output, prediction=pred_file, video=video, rig=rig_file,
+                        camera=camera, view=view, size=_size(size), first=first, count=count, offset_s=offset_s,
+                        individual=individual)
+    res = render_files(req)
+    click.echo(f"{res.path}: {res.n_frames} frames {res.size[0]}x{res.size[1]} at {res.fps:g} fps, "
+               f"{res.posed_frames} with a pose, {res.forecast_frames} with a forecast "
+               f"({res.n_frames / max(res.seconds, 1e-9):.0f} frames/s)")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -120,31 +120,37 @@ def draw_forecast(frame: NDArray[np.uint8], steps: Array, bones: NDArray[np.int6
 
     The farthest step is blended at opacity ``style.fade_to``, the nearest
     drawn opaque, the others in between; farther steps are drawn first so
-    nearer ones stay on top. Blending touches only the bounding box of
-    the poses (plus the line width).
+    nearer ones stay on top. Each blend touches only the bounding box of
+    its own pose (plus the line width), a few thousand pixels.
     """
-    finite = steps[np.isfinite(steps).all(axis=-1)]
-    if finite.size == 0:
-        return
-    h, w = frame.shape[:2]
-    pad = max(style.bone_px, style.joint_px) + 2
-    x0, y0 = np.floor(finite.min(axis=0)).astype(int) - pad
-    x1, y1 = np.ceil(finite.max(axis=0)).astype(int) + pad
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-    if x0 >= x1 or y0 >= y1:
-        return
-    roi = frame[y0:y1, x0:x1]
-    offset = np.array([x0, y0], dtype=np.float64)
     n = len(steps)
+    pad = max(style.bone_px, style.joint_px) // 2 + 2
     for k in range(n - 1, -1, -1):
         alpha = 1.0 if n == 1 else 1.0 - (1.0 - style.fade_to) * k / (n - 1)
-        local = steps[k] - offset
         if alpha >= 1.0:
-            draw_pose(roi, local, bones, style.predicted, style.bone_px, style.joint_px)
+            draw_pose(frame, steps[k], bones, style.predicted, style.bone_px, style.joint_px)
             continue
+        box = _box(steps[k], pad, frame.shape)
+        if box is None:
+            continue
+        x0, y0, x1, y1 = box
+        roi = frame[y0:y1, x0:x1]
         layer = roi.copy()
-        draw_pose(layer, local, bones, style.predicted, style.bone_px, style.joint_px)
+        draw_pose(layer, steps[k] - np.array([x0, y0], dtype=np.float64), bones, style.predicted,
+                  style.bone_px, style.joint_px)
         cv2.addWeighted(layer, alpha, roi, 1.0 - alpha, 0.0, dst=roi)
+
+
+def _box(pixels: Array, pad: int, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
+    """Bounding box ``(x0, y0, x1, y1)`` of the finite points, padded and clipped to the frame."""
+    finite = pixels[np.isfinite(pixels).all(axis=-1)]
+    if finite.size == 0:
+        return None
+    h, w = shape[:2]
+    x0, y0 = np.floor(finite.min(axis=0)).astype(int) - pad
+    x1, y1 = np.ceil(finite.max(axis=0)).astype(int) + pad + 1
+    x0, y0, x1, y1 = max(int(x0), 0), max(int(y0), 0), min(int(x1), w), min(int(y1), h)
+    return None if x0 >= x1 or y0 >= y1 else (x0, y0, x1, y1)
 
 
 def draw_label(frame: NDArray[np.uint8], text: str, color: BGR) -> None:
@@ -159,7 +165,7 @@ def draw_outlines(frame: NDArray[np.uint8], outlines: Sequence[NDArray[np.int32]
                   thickness: int = 2) -> None:
     """Draw precomputed closed outlines (fixed point, see :func:`region_outlines`) in one call."""
     if outlines:
-        cv2.polylines(frame, list(outlines), True, color, thickness, cv2.LINE_AA, SHIFT)
+        cv2.polylines(frame, list(outlines), True, color, thickness, cv2.LINE_8, SHIFT)
 
 
 def region_outlines(regions, project, plane: Array | None = None, samples: int = 64) -> list[NDArray[np.int32]]:

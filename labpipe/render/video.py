@@ -205,7 +205,10 @@ class Overlay:
     def draw(self, frame: NDArray[np.uint8], k: int) -> tuple[bool, bool]:
         """Draw session frame ``k`` (-1: nothing but regions) onto ``frame``; (posed, forecast) drawn."""
         st = self.style
+        # Bottom to top: regions, label, forecast, observed pose (what matters most stays visible).
         draw_outlines(frame, self.outlines, st.region)
+        if st.label:
+            draw_label(frame, f"t {self.times[k]:.2f} s  frame {k}" if k >= 0 else "no pose", st.text)
         posed = forecast = False
         if k >= 0:
             row = self.forecast_row[k]
@@ -216,8 +219,6 @@ class Overlay:
             for i in range(self.observed_px.shape[1]):
                 draw_pose(frame, self.observed_px[k, i], self.bones, st.observed, st.bone_px, st.joint_px)
             posed = bool(np.isfinite(self.observed_px[k]).any())
-        if st.label:
-            draw_label(frame, f"t {self.times[k]:.2f} s  frame {k}" if k >= 0 else "no pose", st.text)
         return posed, forecast
 
 
@@ -337,6 +338,9 @@ def render_overlay(session: Session, output: str | Path, project: Projector, *,
     output = Path(output)
     style = style or Style()
     suffix = output.suffix.lower()
+    if suffix not in CODECS:
+        raise LabpipeError(f"{output}: cannot write {suffix or 'a file without suffix'} video; use one of "
+                           f"{', '.join(CODECS)}")
     if video is not None:
         info = probe_video(video)
         if tuple(info.size) != tuple(project.size):
