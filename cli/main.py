@@ -788,5 +788,40 @@ def render_cmd(session_file: Path, output: Path, pred_file: Path | None, video: 
                f"({res.n_frames / max(res.seconds, 1e-9):.0f} frames/s)")
 
 
+@main.command("report")
+@click.argument("inputs", metavar="INPUT...", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="HTML file to write.")
+@click.option("--rig", "rig_file", type=click.Path(path_type=Path), help="Rig file: score its trigger rules on each session.")
+@click.option("--benchmarks", type=click.Path(path_type=Path),
+              help="docs/benchmarks.md, for the paper's numbers [default: ./docs/benchmarks.md when it exists].")
+@click.option("--title", default="labpipe report", show_default=True, help="Heading of the report.")
+@click.option("--joint", "joints", multiple=True, help="Joint whose trajectory to plot (repeatable; default: the busiest).")
+@_fail_cleanly
+def report_cmd(inputs: tuple[Path, ...], output: Path, rig_file: Path | None, benchmarks: Path | None, title: str,
+               joints: tuple[str, ...]) -> None:
+    """Write one self-contained HTML report of sessions, predictions and model bundles.
+
+    INPUT are session files, prediction files (labpipe predict), bundle
+    folders (with model.json) or folders holding any of them (a batch's
+    output). The report has the data summary, cleaning steps, fit
+    residuals, the bundles' test errors beside the paper's, each
+    prediction's errors against zero- and constant-velocity baselines with
+    figures, training curves and, with --rig, the trigger evaluation.
+    Figures are embedded: the file opens offline, alone.
+
+    \b
+    Example:
+      labpipe report runs/mouse_hmr_canonical S2.h5 S2_pred.h5 --rig rigs/examples/mouse_region.toml -o S2.html
+    """
+    from labpipe.report import collect_inputs, write_report
+
+    if benchmarks is None and Path("docs/benchmarks.md").is_file():
+        benchmarks = Path("docs/benchmarks.md")
+    found = collect_inputs(inputs, rig=rig_file, benchmarks=benchmarks, title=title, joints=joints)
+    path = write_report(found, output)
+    click.echo(f"{path}: {len(found.sessions)} session(s), {len(found.predictions)} prediction file(s), "
+               f"{len(found.bundles)} bundle(s) ({path.stat().st_size / 1e6:.1f} MB, self-contained)")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -33,8 +33,9 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import LineCollection
+from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 from numpy.typing import ArrayLike, NDArray
 
 from labpipe.errors import LabpipeError
@@ -63,10 +64,21 @@ def save_figure(fig: Figure, stem: str | Path, formats: Sequence[str] = ("png", 
     out = []
     for fmt in formats:
         path = stem.with_suffix(f".{fmt}")
-        meta = {"Date": None} if fmt == "svg" else {}
-        atomic_write(path, lambda tmp, f=fmt, m=meta: fig.savefig(tmp, format=f, metadata=m))
+        atomic_write(path, lambda tmp, f=fmt: _savefig(fig, tmp, f))
         out.append(path)
     return out
+
+
+def _savefig(fig: Figure, target, fmt: str) -> None:
+    """``fig.savefig`` with reproducible SVG: no date, clip-path ids from a fixed salt.
+
+    The salt is set with ``rc_context``, which restores matplotlib's settings
+    afterwards: nothing global is left changed.
+    """
+    import matplotlib
+
+    with matplotlib.rc_context({"svg.hashsalt": "labpipe"}):
+        fig.savefig(target, format=fmt, metadata={"Date": None} if fmt == "svg" else {})
 
 
 def figure_bytes(fig: Figure, fmt: str = "png") -> bytes:
@@ -74,7 +86,7 @@ def figure_bytes(fig: Figure, fmt: str = "png") -> bytes:
     import io
 
     buf = io.BytesIO()
-    fig.savefig(buf, format=fmt, metadata={"Date": None} if fmt == "svg" else {})
+    _savefig(fig, buf, fmt)
     return buf.getvalue()
 
 
@@ -177,31 +189,32 @@ def filmstrip(rows: Mapping[str, Array], times_ms: Sequence[float], bones: Seque
     centres = {k: np.broadcast_to(np.nanmean(p, axis=(0, 1), keepdims=True), p.shape[:1] + (1, 2))
                for k, p in poses.items()}
     half = max(float(np.nanmax(np.abs(p - centres[k]))) for k, p in poses.items()) * 1.1 or 1.0
-    fig = new_figure(1.4 * n_c + 1.2, 1.5 * len(labels) + 0.6)
-    grid = fig.subplots(len(labels), n_c, squeeze=False)
+    # One axes holding every panel (row r, column c centred at (2 half c, -2 half r)): a grid of
+    # subplots would cost a layout pass per panel, ten times the drawing itself.
+    fig = new_figure(1.3 * n_c + 1.4, 1.3 * len(labels) + 0.7)
+    ax = fig.add_subplot()
     seg_index = np.array(bones, dtype=int).reshape(-1, 2)
+    step = 2.0 * half
     for r, label in enumerate(labels):
         colour = TRUTH if r == 0 else _colour(r - 1)
-        for c in range(n_c):
-            ax = grid[r, c]
-            p = poses[label][c] - centres[label][c]
-            segs = p[seg_index]
-            ok = np.isfinite(segs).all(axis=(1, 2))
-            ax.add_collection(LineCollection(segs[ok], colors=colour, linewidths=1.6))
-            ax.plot(p[:, 0], p[:, 1], "o", ms=2.2, color=colour)
-            ax.set_xlim(-half, half)
-            ax.set_ylim(-half, half)
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            for side in ax.spines.values():
-                side.set_color("#cccccc")
-            if r == 0:
-                ax.set_title(f"{times_ms[c]:.0f} ms", fontsize=8)
-            if c == 0:
-                ax.set_ylabel(label, fontsize=8)
-    fig.supxlabel(f"{axis_names[axes[0]]} (right), {axis_names[axes[1]]} (up); each row centred on its mean",
-                  fontsize=8)
+        shift = np.stack([np.arange(n_c) * step, np.full(n_c, -r * step)], axis=1)[:, None, :]  # (C, 1, 2)
+        p = poses[label] - centres[label] + shift                                              # (C, J, 2)
+        segs = p[:, seg_index].reshape(-1, 2, 2)
+        ok = np.isfinite(segs).all(axis=(1, 2))
+        ax.add_collection(LineCollection(segs[ok], colors=colour, linewidths=1.6))
+        ax.plot(p[..., 0].ravel(), p[..., 1].ravel(), "o", ms=2.2, color=colour, ls="none")
+        ax.text(-0.55 * step, -r * step, label, rotation=90, ha="right", va="center", fontsize=8)
+    for c in range(n_c):
+        ax.text(c * step, 0.55 * step, f"{times_ms[c]:.0f} ms", ha="center", va="bottom", fontsize=8)
+    frames = [((c - 0.5) * step, (-r - 0.5) * step) for r in range(len(labels)) for c in range(n_c)]
+    ax.add_collection(PatchCollection([Rectangle(xy, step * 0.96, step * 0.96) for xy in frames],
+                                      facecolor="none", edgecolor="#cccccc", linewidth=0.8))
+    ax.set_xlim(-0.6 * step, (n_c - 0.4) * step)
+    ax.set_ylim((-len(labels) + 0.4) * step, 0.75 * step)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    ax.set_title(f"{axis_names[axes[0]]} (right), {axis_names[axes[1]]} (up); each row centred on its mean",
+                 fontsize=8, y=-0.02, va="top")
     if title:
         fig.suptitle(title, fontsize=10)
     return fig

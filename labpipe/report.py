@@ -46,7 +46,7 @@ import numpy as np
 
 from labpipe import __version__
 from labpipe.errors import InputError, LabpipeError
-from labpipe.predict import PREDICTION_FORMAT, Prediction
+from labpipe.render.predictions import PREDICTION_FORMAT, Prediction
 from labpipe.session import Session, atomic_write
 
 MS_HEADER = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*ms\s*$")
@@ -473,6 +473,13 @@ def _busiest_joint(session: Session) -> int:
     return int(np.nanargmax(np.nansum(d, axis=0)))
 
 
+def _joint_index(session: Session, name: str, source: str) -> int:
+    try:
+        return session.skeleton.index(name)
+    except KeyError:
+        raise InputError(source, f"has no joint {name!r} (joints: {', '.join(session.skeleton.joint_names)})") from None
+
+
 def forecast_section(session_name: str, session: Session, pred_name: str, pred: Prediction,
                      joints: Sequence[str] = ()) -> str:
     """Section 5 for one prediction: errors against baselines, filmstrip, trajectories with cones."""
@@ -520,7 +527,7 @@ def forecast_section(session_name: str, session: Session, pred_name: str, pred: 
                       f"(t = {session.timestamps[pred.frame_index[row] * step]:.2f} s)"),
             "Ground truth and each method along the horizon, from the same moment (cf. the paper's Figure 3)."))
     # Trajectories of chosen joints, with cones of the model's measured mean error.
-    chosen = [session.skeleton.index(j) for j in joints] if joints else [_busiest_joint(session)]
+    chosen = [_joint_index(session, j, session_name) for j in joints] if joints else [_busiest_joint(session)]
     dims = min(session.n_dims, 3)
     labels, series, fc_cols = [], [], []
     for j in chosen:
@@ -537,8 +544,8 @@ def forecast_section(session_name: str, session: Session, pred_name: str, pred: 
         trajectory_cone(session.timestamps, np.stack(series, axis=-1), list(pred.frame_index[starts_rows] * step),
                         pred.horizon_s, forecasts, spread, labels, unit,
                         f"{session_name}: trajectories and forecasts"),
-        "Observed coordinates (black), forecasts from six moments (blue) and a cone of the model's mean "
-        "error at each horizon."))
+        f"Observed coordinates of {', '.join(session.skeleton.joint_names[j] for j in chosen)} (black), "
+        "forecasts from six moments (blue) and a cone of the model's mean error at each horizon."))
     return "\n".join(parts)
 
 

@@ -147,3 +147,12 @@ def test_demo_runs_on_shipped_samples(tmp_path: Path):
     assert r.exit_code == 0, r.output
     assert (tmp_path / "liex_mouse_S2.h5").exists() and (tmp_path / "liex_fish_S6_first600.h5").exists()
     assert "residual" in r.output and "1147" in r.output
+    # It ends with a forecast, an overlay video and a self-contained report, and says where they are.
+    video, report = tmp_path / "liex_mouse_S2_overlay.mp4", tmp_path / "report.html"
+    assert f"video:    {video}" in r.output and f"report:   {report}" in r.output
+    import cv2
+
+    cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 125 and int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 640
+    cap.release()
+    assert "<h2>Forecasts of" in report.read_text() and "<script" not in report.read_text()

@@ -1,7 +1,8 @@
 """Prediction files read back, matched to session frames, scored, and simple baselines.
 
-A prediction (:class:`labpipe.predict.Prediction`, file layout in
-``docs/formats.md``) holds, for row ``n``, the forecast made after
+A prediction (:class:`Prediction` here, the same fields as
+:class:`labpipe.predict.Prediction`, whose objects every function here
+also takes; file layout in ``docs/formats.md``) holds, for row ``n``, the forecast made after
 observing frame ``frame_index[n]`` (at the model's frame rate ``fps``) of
 the next ``H`` frames, ``horizon_s[h]`` seconds ahead. The session may run
 at an integer multiple of the model's rate (the model kept every ``k``-th
@@ -26,10 +27,61 @@ import numpy as np
 from numpy.typing import NDArray
 
 from labpipe.errors import InputError, LabpipeError
-from labpipe.predict import PREDICTION_FORMAT, Prediction
-from labpipe.session import Session
+from labpipe.session import Session, atomic_write
 
 Array = NDArray[np.float64]
+
+#: ``labpipe.predict.PREDICTION_FORMAT``, repeated rather than imported: that module loads torch (seconds),
+#: which drawing and reporting never need. A test checks that the two agree.
+PREDICTION_FORMAT = "labpipe-prediction"
+
+
+@dataclass
+class Prediction:
+    """Future poses for the rows of a session (the fields of :class:`labpipe.predict.Prediction`).
+
+    Attributes
+    ----------
+    frame_index : (N,)
+        Last observed frame of each row, at ``fps``.
+    horizon_s : (H,)
+        Seconds after that frame of each predicted frame.
+    positions : (N, H, I, J, D)
+        Predicted joint positions, session units.
+    features : (N, H, I, F)
+        The model's raw outputs (``F = 0`` for baselines).
+    fps
+        Frame rate of ``frame_index``.
+    """
+
+    frame_index: NDArray[np.int64]
+    horizon_s: Array
+    positions: Array
+    features: NDArray[np.floating]
+    fps: float
+
+
+def write_prediction_file(pred: Prediction, path: str | Path, bundle: str, session: str) -> Path:
+    """Write a prediction file in ``labpipe predict``'s layout (``docs/formats.md``), atomically.
+
+    ``bundle`` names what made the forecast (a bundle folder, or a baseline
+    such as ``"constant_velocity"``); ``session`` the session file it forecasts.
+    """
+
+    def writer(tmp: Path) -> None:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = PREDICTION_FORMAT
+            f.attrs["schema_version"] = 1
+            f.attrs["fps"] = float(pred.fps)
+            f.attrs["bundle"] = bundle
+            f.attrs["session"] = session
+            f.create_dataset("frame_index", data=np.asarray(pred.frame_index))
+            f.create_dataset("horizon_s", data=np.asarray(pred.horizon_s))
+            d = f.create_dataset("positions", data=pred.positions, compression="gzip", compression_opts=1)
+            d.attrs["axes"] = "row,horizon,individual,joint,space"
+            f.create_dataset("features", data=pred.features, compression="gzip", compression_opts=1)
+
+    return atomic_write(path, writer)
 
 
 def read_prediction(path: str | Path) -> Prediction:

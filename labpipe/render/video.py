@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from labpipe.errors import InputError, LabpipeError
-from labpipe.predict import Prediction
+from labpipe.render.predictions import Prediction
 from labpipe.render.draw import Style, draw_forecast, draw_label, draw_outlines, draw_pose, ghost_steps, \
     region_outlines
 from labpipe.render.predictions import check_matches, placed_positions, rows_by_frame
