@@ -26,35 +26,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from labpipe.kinematics import reachable_order
+from labpipe.quaternion import mul as _mul  # plain arithmetic: works on floats as on arrays
+from labpipe.quaternion import rotate as _rotate_q
 
 __all__ = ["pose_params", "params_positions", "ChainOrder"]
 
 _Q = tuple[float, float, float, float]
 _SMALL = 1e-4  # below this angle the rotation-vector series are used (as labpipe.quaternion)
-
-
-def _mul(a: _Q, b: _Q) -> _Q:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def _rotate(q: _Q, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
-    w, x, y, z = q
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx)
-
-
-def _x_axis(q: _Q) -> tuple[float, float, float]:
-    w, x, y, z = q
-    return 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)
 
 
 def _from_rotvec(rx: float, ry: float, rz: float) -> _Q:
@@ -140,7 +118,7 @@ def pose_params(pose: NDArray[np.float64], chain: ChainOrder, frames: str = "tra
         inv = 1.0 / dist
         ux, uy, uz = dx * inv, dy * inv, dz * inv
         if frames == "transport":
-            w, q_local = _minimal(*_rotate((rp[0], -rp[1], -rp[2], -rp[3]), ux, uy, uz))
+            w, q_local = _minimal(*_rotate_q((rp[0], -rp[1], -rp[2], -rp[3]), (ux, uy, uz)))
         else:
             q_abs = _minimal(ux, uy, uz)[1]
             w = _to_rotvec(_mul((rp[0], -rp[1], -rp[2], -rp[3]), q_abs))
@@ -172,7 +150,7 @@ def params_positions(params: NDArray[np.float64], chain: ChainOrder) -> NDArray[
                 rots[j], pos[j] = q, (tx, ty, tz)
             else:
                 rots[j] = r = _mul(rots[p], q)
-                ox, oy, oz = _rotate(r, tx, ty, tz)
+                ox, oy, oz = _rotate_q(r, (tx, ty, tz))
                 px, py, pz = pos[p]
                 pos[j] = (px + ox, py + oy, pz + oz)
             out[n, j] = pos[j]
