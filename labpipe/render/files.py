@@ -9,7 +9,7 @@ session, video                projector
 3-D, video                    the rig's camera (``camera`` names it when
                               the rig has several)
 3-D, no video, ``camera``     that camera, on a canvas of its image size
-no video                      orthographic ``view`` fitted to the data
+no video                      orthographic ``view`` fitted to the frames drawn
 ============================  ==========================================
 """
 
@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from labpipe.errors import InputError, LabpipeError
 from labpipe.render.draw import Style
@@ -101,7 +103,9 @@ def choose_projector(session: Session, req: RenderRequest, rig=None) -> Projecto
             raise InputError(req.session, "a camera projects 3-D sessions; this one is 2-D")
         return CameraView(_pick_camera(rig, req.camera, req.rig))
     view = req.view or ("top" if session.n_dims == 3 else "image")
-    return fit_ortho(session.keypoints, view, req.size)
+    # Fit the frames being drawn, not the whole recording: a short clip fills the canvas.
+    shown = session.keypoints[req.first : None if req.count is None else req.first + req.count]
+    return fit_ortho(shown if np.isfinite(shown).any() else session.keypoints, view, req.size)
 
 
 def render_files(req: RenderRequest, style: Style | None = None) -> RenderResult:
