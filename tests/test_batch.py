@@ -159,7 +159,7 @@ def test_bad_sessions_fail_alone_with_clear_messages(tmp_path: Path) -> None:
 
 
 def test_cli_batch_summary_exit_status_and_set(tmp_path: Path) -> None:
-    path = write_batch(tmp_path, n_synthetic=2)
+    path = write_batch(tmp_path, n_synthetic=2, stages='["ingest", "clean", "fit"]')  # no torch: quick workers
     runner = CliRunner()
     res = runner.invoke(main, ["batch", str(path), "--workers", "1", "--quiet"])
     assert res.exit_code == 0, res.output
@@ -235,9 +235,19 @@ def test_journal_survives_a_cut_last_line(tmp_path: Path) -> None:
     assert again.get("a", "ingest").key == "k3" and (tmp_path / JOURNAL).read_text() == ""
 
 
+def test_bundle_file_names_agree_with_labpipe_bundle() -> None:
+    from labpipe import bundle
+    from labpipe.batch.stages import BUNDLE_FILES
+
+    assert BUNDLE_FILES == (bundle.MANIFEST, bundle.WEIGHTS)
+
+
 def test_core_never_imports_dask(tmp_path: Path) -> None:
     path = write_batch(tmp_path, n_synthetic=1, stages='["ingest"]')
     code = ("import sys; from labpipe.batch import load_batch, run_batch; import labpipe.cli.main; "
             f"s = run_batch(load_batch({str(path)!r}), inline=True); assert s.counts['ok'] == 2; "
-            "assert not [m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')], 'dask imported'")
+            "assert not [m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')], 'dask imported'; "
+            # a rerun with nothing to do must not pay for importing torch either
+            f"s = run_batch(load_batch({str(path)!r}), inline=True); assert s.counts['skipped'] == 2; "
+            "assert 'torch' not in sys.modules, 'torch imported by a no-op rerun'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

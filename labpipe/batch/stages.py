@@ -229,11 +229,15 @@ def session_plans(session: Any, stages: tuple[str, ...], params: dict[str, dict[
     return plans
 
 
+# labpipe.bundle's MANIFEST and WEIGHTS; not imported from there because that
+# imports torch, which a rerun with nothing to do should not wait for
+# (tests/test_batch.py checks that the names agree).
+BUNDLE_FILES = ("model.json", "weights.pt")
+
+
 def bundle_files(bundle: FileRef, root: Path) -> dict[str, FileRef]:
     """The files of a bundle a prediction depends on."""
-    from labpipe.bundle import MANIFEST, WEIGHTS
-
-    return {f"bundle/{name}": ref(bundle.path / name, root) for name in (MANIFEST, WEIGHTS)}
+    return {f"bundle/{name}": ref(bundle.path / name, root) for name in BUNDLE_FILES}
 
 
 def _missing(message: str) -> None:
@@ -246,19 +250,31 @@ def _bind(fn: Callable[..., None], *args: Any) -> Callable[[], None]:
 
 # ------------------------------------------------------------------ train
 def training_files(experiment: Path) -> list[Path]:
-    """The experiment file and the data files its protocol reads (what a retrain depends on)."""
-    from labpipe.experiment import load_experiment
+    """The experiment file and the data files its protocol reads (what a retrain depends on).
 
-    exp = load_experiment(experiment)
+    Read from the TOML directly rather than through
+    :func:`labpipe.experiment.load_experiment`, which imports torch (the
+    model registry): a rerun that has nothing to do should not pay for it.
+    A bad experiment still fails the train stage, where it is loaded.
+    """
+    from labpipe.tomlfile import load_toml
+
+    data = load_toml(experiment).get("data", {})
+    data = data if isinstance(data, dict) else {}
+    folder = experiment.parent
+
+    def resolve(p: str) -> Path:
+        return Path(p) if Path(p).is_absolute() else (folder / p).resolve()
+
     files = [experiment]
-    if exp.protocol == "sessions":
+    if data.get("protocol") == "sessions":
         for key in ("train", "test"):
-            specs = exp.data.get(key, [])
+            specs = data.get(key, [])
             for spec in [specs] if isinstance(specs, str) else specs:
-                files += sorted(Path(m) for m in globlib.glob(str(exp.resolve(spec))))
-    elif "root" in exp.data:
-        root = exp.resolve(exp.data["root"])
-        sub = root / str(exp.data["species"]) if exp.protocol == "liex" and "species" in exp.data else root
+                files += sorted(Path(m) for m in globlib.glob(str(resolve(str(spec)))))
+    elif "root" in data:
+        root = resolve(str(data["root"]))
+        sub = root / str(data["species"]) if data.get("protocol") == "liex" and "species" in data else root
         files += sorted(p for p in sub.rglob("*") if p.is_file())
     return files
 
