@@ -481,21 +481,31 @@ def _joint_index(session: Session, name: str, source: str) -> int:
 
 
 def forecast_section(session_name: str, session: Session, pred_name: str, pred: Prediction,
-                     joints: Sequence[str] = ()) -> str:
-    """Section 5 for one prediction: errors against baselines, filmstrip, trajectories with cones."""
+                     joints: Sequence[str] = (), method: str | None = None) -> str:
+    """Section 5 for one prediction: errors against baselines, filmstrip, trajectories with cones.
+
+    ``method`` names the forecaster in tables and legends (default: the prediction file's stem).
+    """
     from labpipe.figures import error_vs_horizon, filmstrip, per_joint_error, trajectory_cone
-    from labpipe.render.predictions import frame_step, placed_positions, prediction_errors, summarise_errors
+    from labpipe.render.predictions import (frame_step, is_body_centred, placed_positions, prediction_errors,
+                                            summarise_errors)
 
     step = frame_step(session, pred, pred_name)
-    methods = {Path(pred_name).stem: pred, "zero_velocity": baseline_like(session, pred, "zero_velocity"),
-               "constant_velocity": baseline_like(session, pred, "constant_velocity")}
-    summaries = {m: summarise_errors(prediction_errors(session, p), p.horizon_s) for m, p in methods.items()}
+    method = method or Path(pred_name).stem
+    methods = {method: pred}
+    for kind in ("zero_velocity", "constant_velocity"):
+        if kind != method:  # a baseline's own prediction file is not compared with itself
+            methods[kind] = baseline_like(session, pred, kind)
+    # A body-centred model is scored on posture alone: the baselines then are too (same rows, same terms).
+    centred = is_body_centred(session, pred)
+    summaries = {m: summarise_errors(prediction_errors(session, p, centred), p.horizon_s) for m, p in methods.items()}
     ms = np.round(pred.horizon_s * 1000.0, 3)
     pick = _table_horizons(ms)
     unit = session.units
     parts = [f"<h2>Forecasts of {_esc(session_name)} by {_esc(pred_name)}</h2>",
              f'<p class="note">{len(pred.frame_index)} forecasts, {len(ms)} steps of {1000 / pred.fps:.0f} ms; '
-             f"errors are distances to the recorded joints ({_esc(unit)}), mean over forecasts and joints; "
+             f"errors are distances to the recorded joints ({_esc(unit)}), mean over forecasts and joints"
+             f"{', relative to the root joint (the model is body-centred)' if centred else ''}; "
              "baselines on the same rows.</p>"]
     rows = [[m, *(_fmt(s.by_horizon[i], 4) for i in pick), _fmt(float(np.nanmean(s.by_horizon)), 4)]
             for m, s in summaries.items()]
@@ -520,7 +530,7 @@ def forecast_section(session_name: str, session: Session, pred_name: str, pred: 
         strip = {"ground truth": session.keypoints[target[row, cols], 0]}
         for m, p in placed.items():
             strip[m] = p[row, cols, 0]
-        axes = (0, 2) if session.n_dims == 3 else (0, 1)
+        axes = _strip_axes(session)
         parts.append(figure_html(
             filmstrip(strip, ms[cols], session.skeleton.bones, axes,
                       f"{session_name}: forecast after frame {pred.frame_index[row] * step} "
@@ -537,9 +547,9 @@ def forecast_section(session_name: str, session: Session, pred_name: str, pred: 
             fc_cols.append((j, a))
     n_starts = 6
     starts_rows = np.linspace(0, len(pred.frame_index) - 1, n_starts + 2)[1:-1].astype(int)
-    model_pos = placed[Path(pred_name).stem]
+    model_pos = placed[method]
     forecasts = np.stack([model_pos[starts_rows, :, 0, j, a] for j, a in fc_cols], axis=-1)
-    spread = summaries[Path(pred_name).stem].by_horizon
+    spread = summaries[method].by_horizon
     parts.append(figure_html(
         trajectory_cone(session.timestamps, np.stack(series, axis=-1), list(pred.frame_index[starts_rows] * step),
                         pred.horizon_s, forecasts, spread, labels, unit,
@@ -547,6 +557,22 @@ def forecast_section(session_name: str, session: Session, pred_name: str, pred: 
         f"Observed coordinates of {', '.join(session.skeleton.joint_names[j] for j in chosen)} (black), "
         "forecasts from six moments (blue) and a cone of the model's mean error at each horizon."))
     return "\n".join(parts)
+
+
+def _strip_axes(session: Session) -> tuple[int, int]:
+    """The view of a filmstrip: the pose's largest extent drawn upwards, its second largest across.
+
+    An upright person (Human3.6M, y up) is seen from the side; a mouse or a
+    fish, longest along the floor, from above. Extents are per pose
+    (max - min over joints), averaged over frames.
+    """
+    if session.n_dims == 2:
+        return (0, 1)
+    kp = session.keypoints[:, 0]
+    with np.errstate(invalid="ignore"):
+        extent = np.nanmean(np.nanmax(kp, axis=1) - np.nanmin(kp, axis=1), axis=0)
+    order = np.argsort(-np.nan_to_num(extent, nan=0.0))
+    return int(order[1]), int(order[0])
 
 
 def _table_horizons(ms: np.ndarray) -> list[int]:
@@ -606,6 +632,13 @@ def _pair_predictions(inputs: ReportInputs) -> list[tuple[Path, Path, Path | Non
     return pairs
 
 
+def _method_name(pred_path: Path) -> str:
+    """What made a prediction file: its bundle folder's name (or baseline's), else the file's stem."""
+    with h5py.File(pred_path, "r") as f:
+        bundle = str(f.attrs.get("bundle", "")).rstrip("/")
+    return Path(bundle).name if bundle else Path(pred_path).stem
+
+
 def build_report(inputs: ReportInputs) -> str:
     """The report's HTML text (module docstring)."""
     from labpipe.render.predictions import read_prediction
@@ -626,7 +659,7 @@ def build_report(inputs: ReportInputs) -> str:
         body.append(bundle_error_section(bundles, tables))
     for pred_path, session_path, _ in pairs:
         body.append(forecast_section(str(session_path), sessions[str(session_path)], str(pred_path),
-                                     read_prediction(pred_path), inputs.joints))
+                                     read_prediction(pred_path), inputs.joints, _method_name(pred_path)))
     if bundles:
         body.append(training_section(bundles))
     if inputs.rig is not None and session_paths:

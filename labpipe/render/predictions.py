@@ -180,28 +180,36 @@ def rows_by_frame(session: Session, pred: Prediction, step: int | None = None) -
     return rows
 
 
-def prediction_errors(session: Session, pred: Prediction) -> Array:
+def prediction_errors(session: Session, pred: Prediction, centred: bool | None = None) -> Array:
     """Euclidean error of every predicted joint, ``(N, H, I, J)`` in session units.
 
     The truth for row ``n``, step ``h`` is session frame ``(frame_index[n] +
     h + 1) * step`` (module docstring); NaN where that frame is past the
-    session's end or the joint is missing there. Body-centred predictions
-    are compared with the root-centred truth.
+    session's end or the joint is missing there.
+
+    Parameters
+    ----------
+    centred
+        Compare poses relative to their root joint (both forecast and
+        truth), leaving out where the body went. Default: when the forecast
+        is body-centred (:func:`is_body_centred`). Give ``True`` to score a
+        baseline on the same terms as a body-centred model.
 
     Note that models on the Lie-X protocol forecast the *smoothed* fish
     (a causal 7-frame mean): measured against the raw session, as here,
     the error includes the smoothing's own offset.
     """
     step = check_matches(session, pred)
-    n, h = pred.positions.shape[:2]
+    h = pred.positions.shape[1]
     target = (pred.frame_index[:, None] + np.arange(1, h + 1)[None, :]) * step  # (N, H)
     inside = target < session.n_frames
     truth = np.full(pred.positions.shape, np.nan)
     truth[inside] = session.keypoints[target[inside]]
     guess = pred.positions
-    if is_body_centred(session, pred):
+    if is_body_centred(session, pred) if centred is None else centred:
         root = session.skeleton.roots[0]
         truth = truth - truth[..., root : root + 1, :]
+        guess = guess - guess[..., root : root + 1, :]
     return np.linalg.norm(guess - truth, axis=-1)
 
 
