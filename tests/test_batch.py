@@ -251,3 +251,33 @@ def test_core_never_imports_dask(tmp_path: Path) -> None:
             f"s = run_batch(load_batch({str(path)!r}), inline=True); assert s.counts['skipped'] == 2; "
             "assert 'torch' not in sys.modules, 'torch imported by a no-op rerun'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_lift_stage_with_per_session_depth_and_rig(tmp_path: Path) -> None:
+    import numpy as np
+
+    from labpipe.camera import Camera, save_cameras
+    from labpipe.session import Session, read_session, write_session
+    from labpipe.skeleton import load_skeleton
+
+    cam = Camera("top", (64, 48), np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]]))
+    save_cameras([cam], tmp_path / "rig.toml")
+    rng = np.random.default_rng(3)
+    for name in ("a", "b"):
+        px = np.stack([rng.uniform(10, 50, (12, 5)), rng.uniform(10, 38, (12, 5))], axis=-1)
+        write_session(Session(px[:, None], load_skeleton("liex-mouse"), fps=25.0, units="px"), tmp_path / f"{name}.h5")
+        np.save(tmp_path / f"{name}_depth.npy", np.full((12, 48, 64), 800, np.uint16))  # a wall 800 mm away
+    path = tmp_path / "lift.toml"
+    path.write_text('[batch]\noutput = "out"\nstages = ["ingest", "lift", "fit"]\n'
+                    '[[batch.sources]]\nglob = "*.h5"\ndepth = "{stem}_depth.npy"\nrig = "rig.toml"\n')
+    summary = run_batch(load_batch(path), inline=True)
+    assert summary.counts == {"ok": 2, "skipped": 0, "failed": 0}
+    lifted = read_session(tmp_path / "out" / "sessions" / "a" / "lift.h5")
+    assert lifted.n_dims == 3 and lifted.units == "mm"
+    assert np.allclose(lifted.keypoints[..., 2], 800.0, atol=1.0)
+    assert read_session(tmp_path / "out" / "sessions" / "a" / "fit.h5").fit is not None
+    r = Manifest.load(tmp_path / "out").get("b", "lift")
+    assert set(r.inputs) == {"session", "depth", "rig"} and r.inputs["depth"].path == str(tmp_path / "b_depth.npy")
+    (tmp_path / "b_depth.npy").unlink()
+    again = run_batch(load_batch(path), inline=True)
+    assert "b_depth.npy" in dict(again.failures)["b"] and again.results["a"].outcomes["lift"] == "skipped"
