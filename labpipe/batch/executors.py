@@ -163,6 +163,11 @@ class DaskExecutor:
             self._own_client = True
         return self
 
+    @property
+    def workers(self) -> int:
+        """Worker processes the scheduler knows of now."""
+        return len(self._client.scheduler_info().get("workers", {})) if self._client is not None else 0
+
     def __exit__(self, *exc: Any) -> None:
         if self._own_client and self._client is not None:
             self._client.close()

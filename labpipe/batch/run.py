@@ -135,7 +135,8 @@ def _run(spec: BatchSpec, root: Path, manifest: Manifest, summary: BatchSummary,
             return executors[0]
 
         if todo_models:
-            ex = executor_for(len(todo_models))
+            # sized for the sessions too: the same pool runs them after training
+            ex = executor_for(max(len(todo_models), len(spec.sessions)))
             for task, res in ex.run(run_session_task, [_with_threads(t, ex) for t in todo_models]):
                 res = res if isinstance(res, SessionResult) else _failed_result(task, res)
                 manifest.append(res.records)
