@@ -484,12 +484,14 @@ def forecast_section(session_name: str, session: Session, pred_name: str, pred: 
                      joints: Sequence[str] = (), method: str | None = None) -> str:
     """Section 5 for one prediction: errors against baselines, filmstrip, trajectories with cones.
 
-    ``method`` names the forecaster in tables and legends (default: the prediction file's stem).
+    ``method`` names the forecaster in tables and legends (default: the
+    prediction file's stem). Filmstrip and trajectories show the first
+    individual; the errors are over all of them.
     """
-    from labpipe.figures import error_vs_horizon, filmstrip, per_joint_error, trajectory_cone
-    from labpipe.render.predictions import (frame_step, is_body_centred, placed_positions, prediction_errors,
-                                            summarise_errors)
+    from labpipe.render.predictions import frame_step, is_body_centred, placed_positions, prediction_errors, \
+        summarise_errors
 
+    chosen = [_joint_index(session, j, session_name) for j in joints] if joints else [_busiest_joint(session)]
     step = frame_step(session, pred, pred_name)
     method = method or Path(pred_name).stem
     methods = {method: pred}
@@ -499,64 +501,75 @@ def forecast_section(session_name: str, session: Session, pred_name: str, pred: 
     # A body-centred model is scored on posture alone: the baselines then are too (same rows, same terms).
     centred = is_body_centred(session, pred)
     summaries = {m: summarise_errors(prediction_errors(session, p, centred), p.horizon_s) for m, p in methods.items()}
+    placed = {m: placed_positions(session, p, step) for m, p in methods.items()}
     ms = np.round(pred.horizon_s * 1000.0, 3)
-    pick = _table_horizons(ms)
-    unit = session.units
     parts = [f"<h2>Forecasts of {_esc(session_name)} by {_esc(pred_name)}</h2>",
              f'<p class="note">{len(pred.frame_index)} forecasts, {len(ms)} steps of {1000 / pred.fps:.0f} ms; '
-             f"errors are distances to the recorded joints ({_esc(unit)}), mean over forecasts and joints"
+             f"errors are distances to the recorded joints ({_esc(session.units)}), mean over forecasts and joints"
              f"{', relative to the root joint (the model is body-centred)' if centred else ''}; "
-             "baselines on the same rows.</p>"]
+             "baselines on the same rows.</p>",
+             _error_parts(session_name, session, summaries, ms),
+             _filmstrip_part(session_name, session, pred, placed, step, ms),
+             _trajectory_part(session_name, session, pred, placed[method], summaries[method].by_horizon, chosen,
+                              step)]
+    return "\n".join(p for p in parts if p)
+
+
+def _error_parts(session_name: str, session: Session, summaries: Mapping[str, Any], ms: np.ndarray) -> str:
+    """The error table by horizon, its figure, and the per-joint figure."""
+    from labpipe.figures import error_vs_horizon, per_joint_error
+
+    pick = _table_horizons(ms)
     rows = [[m, *(_fmt(s.by_horizon[i], 4) for i in pick), _fmt(float(np.nanmean(s.by_horizon)), 4)]
             for m, s in summaries.items()]
-    parts.append(html_table(["", *(f"{ms[i]:g} ms" for i in pick), "mean"], rows))
     curves = {m: {float(ms[i]): float(s.by_horizon[i]) for i in range(len(ms))} for m, s in summaries.items()}
-    parts.append(figure_html(error_vs_horizon(curves, unit, f"{session_name}: error against horizon"),
-                             "Mean per-joint position error against horizon."))
-    parts.append(figure_html(per_joint_error({m: s.by_joint for m, s in summaries.items()},
-                                             session.skeleton.joint_names, unit,
-                                             f"per-joint error, mean over 0–{ms[-1]:g} ms"),
-                             "Mean error of each joint over the whole horizon."))
-    # Filmstrip from the forecast whose truth moves most over the horizon: where methods differ.
-    placed = {m: placed_positions(session, p, step) for m, p in methods.items()}
+    return "\n".join([
+        html_table(["", *(f"{ms[i]:g} ms" for i in pick), "mean"], rows),
+        figure_html(error_vs_horizon(curves, session.units, f"{session_name}: error against horizon"),
+                    "Mean per-joint position error against horizon."),
+        figure_html(per_joint_error({m: s.by_joint for m, s in summaries.items()}, session.skeleton.joint_names,
+                                    session.units, f"per-joint error, mean over 0–{ms[-1]:g} ms"),
+                    "Mean error of each joint over the whole horizon.")])
+
+
+def _filmstrip_part(session_name: str, session: Session, pred: Prediction, placed: Mapping[str, np.ndarray],
+                    step: int, ms: np.ndarray) -> str:
+    """The filmstrip of the forecast whose truth travels farthest over the horizon (where methods differ)."""
+    from labpipe.figures import filmstrip
+
     target = (pred.frame_index[:, None] + np.arange(1, len(ms) + 1)[None]) * step
     inside = target[:, -1] < session.n_frames
-    if inside.any():
-        travel = np.full(len(target), -np.inf)
-        ends = session.keypoints[target[inside, -1], 0] - session.keypoints[pred.frame_index[inside] * step, 0]
-        travel[inside] = np.nan_to_num(np.linalg.norm(ends, axis=-1).mean(axis=-1), nan=-np.inf)
-        row = int(np.argmax(travel))
-        cols = _filmstrip_columns(len(ms))
-        strip = {"ground truth": session.keypoints[target[row, cols], 0]}
-        for m, p in placed.items():
-            strip[m] = p[row, cols, 0]
-        axes = _strip_axes(session)
-        parts.append(figure_html(
-            filmstrip(strip, ms[cols], session.skeleton.bones, axes,
-                      f"{session_name}: forecast after frame {pred.frame_index[row] * step} "
-                      f"(t = {session.timestamps[pred.frame_index[row] * step]:.2f} s)"),
-            "Ground truth and each method along the horizon, from the same moment (cf. the paper's Figure 3)."))
-    # Trajectories of chosen joints, with cones of the model's measured mean error.
-    chosen = [_joint_index(session, j, session_name) for j in joints] if joints else [_busiest_joint(session)]
-    dims = min(session.n_dims, 3)
-    labels, series, fc_cols = [], [], []
-    for j in chosen:
-        for a in range(dims):
-            labels.append(f"{session.skeleton.joint_names[j]} {'xyz'[a]}")
-            series.append(session.keypoints[:, 0, j, a])
-            fc_cols.append((j, a))
-    n_starts = 6
-    starts_rows = np.linspace(0, len(pred.frame_index) - 1, n_starts + 2)[1:-1].astype(int)
-    model_pos = placed[method]
-    forecasts = np.stack([model_pos[starts_rows, :, 0, j, a] for j, a in fc_cols], axis=-1)
-    spread = summaries[method].by_horizon
-    parts.append(figure_html(
-        trajectory_cone(session.timestamps, np.stack(series, axis=-1), list(pred.frame_index[starts_rows] * step),
-                        pred.horizon_s, forecasts, spread, labels, unit,
-                        f"{session_name}: trajectories and forecasts"),
-        f"Observed coordinates of {', '.join(session.skeleton.joint_names[j] for j in chosen)} (black), "
-        "forecasts from six moments (blue) and a cone of the model's mean error at each horizon."))
-    return "\n".join(parts)
+    if not inside.any():
+        return ""
+    travel = np.full(len(target), -np.inf)
+    ends = session.keypoints[target[inside, -1], 0] - session.keypoints[pred.frame_index[inside] * step, 0]
+    travel[inside] = np.nan_to_num(np.linalg.norm(ends, axis=-1).mean(axis=-1), nan=-np.inf)
+    row = int(np.argmax(travel))
+    cols = _filmstrip_columns(len(ms))
+    strip = {"ground truth": session.keypoints[target[row, cols], 0]}
+    strip.update({m: p[row, cols, 0] for m, p in placed.items()})
+    last = int(pred.frame_index[row] * step)
+    fig = filmstrip(strip, ms[cols], session.skeleton.bones, _strip_axes(session),
+                    f"{session_name}: forecast after frame {last} (t = {session.timestamps[last]:.2f} s)")
+    return figure_html(fig, "Ground truth and each method along the horizon, from the same moment "
+                            "(cf. the paper's Figure 3).")
+
+
+def _trajectory_part(session_name: str, session: Session, pred: Prediction, model_pos: np.ndarray,
+                     spread: np.ndarray, chosen: Sequence[int], step: int, n_starts: int = 6) -> str:
+    """Coordinates of the chosen joints over time, forecasts from ``n_starts`` moments, error cones."""
+    from labpipe.figures import trajectory_cone
+
+    cols = [(j, a) for j in chosen for a in range(min(session.n_dims, 3))]
+    labels = [f"{session.skeleton.joint_names[j]} {'xyz'[a]}" for j, a in cols]
+    observed = np.stack([session.keypoints[:, 0, j, a] for j, a in cols], axis=-1)
+    rows = np.linspace(0, len(pred.frame_index) - 1, n_starts + 2)[1:-1].astype(int)
+    forecasts = np.stack([model_pos[rows, :, 0, j, a] for j, a in cols], axis=-1)
+    fig = trajectory_cone(session.timestamps, observed, list(pred.frame_index[rows] * step), pred.horizon_s,
+                          forecasts, spread, labels, session.units, f"{session_name}: trajectories and forecasts")
+    return figure_html(fig, f"Observed coordinates of {', '.join(session.skeleton.joint_names[j] for j in chosen)} "
+                            f"(black), forecasts from {n_starts} moments (blue) and a cone of the model's mean "
+                            "error at each horizon.")
 
 
 def _strip_axes(session: Session) -> tuple[int, int]:

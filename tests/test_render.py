@@ -237,3 +237,9 @@ def test_canvas_views_and_regions(tmp_path: Path):
     rim = view(np.array([[50.0, 20.0, 0.0], [50.0, -20.0, 0.0]]))
     for p in rim:
         assert_colour(frame, p, STYLE.region, 80)
+
+
+@pytest.mark.parametrize("command", ["render", "report"])
+def test_help_has_an_example(command: str):
+    r = CliRunner().invoke(main, [command, "--help"])
+    assert r.exit_code == 0 and "Example" in r.output and f"labpipe {command}" in r.output
