@@ -8,8 +8,10 @@ lands within 1/16 px of where it projects.
 
 Speed: every bone of a skeleton is one segment of a single
 ``cv2.polylines`` call, and every joint a zero-length segment of a second
-one (a thick zero-length line is a filled disc): two calls per pose, no
-per-joint Python work beyond building one small integer array. A faded
+one (a thick zero-length line is a filled disc): two calls per pose. The
+fixed-point coordinates, validity masks and bounding boxes of every pose
+of a video are computed once, vectorised (:func:`pose_geometry`), so a
+frame costs only the OpenCV calls. A faded
 forecast pose is blended only inside the bounding box of what it covers,
 never over the whole frame.
 """
@@ -76,37 +78,77 @@ def _fixed(points: Array) -> NDArray[np.int32]:
     return np.rint(points * _ONE).astype(np.int32)
 
 
-def bone_segments(pixels: Array, bones: NDArray[np.int64]) -> NDArray[np.int32]:
-    """Segments ``(B', 2, 2)`` (fixed point) of the bones whose two ends are finite.
+@dataclass(frozen=True)
+class PoseGeometry:
+    """What OpenCV needs to draw many poses, computed once for all of them (vectorised).
+
+    Leading axes ``...`` are whatever the poses came with: ``(T, I)`` for
+    the observed poses of a session, ``(N, S, I)`` for forecast steps.
+
+    Attributes
+    ----------
+    segments : (..., B, 2, 2) int32
+        Each bone's two ends, fixed point (:data:`SHIFT` fractional bits).
+    segment_ok : (..., B) bool
+        Bones whose two ends are both finite (and within OpenCV's range).
+    joints : (..., J, 2, 2) int32
+        Each joint as a zero-length segment (a thick one is a disc).
+    joint_ok : (..., J) bool
+        Finite joints.
+    box : (..., 4) int32
+        ``(x0, y0, x1, y1)`` pixel bounds of the finite joints (``x1 < x0``
+        when there is none), for blending only where a pose is.
+    """
+
+    segments: NDArray[np.int32]
+    segment_ok: NDArray[np.bool_]
+    joints: NDArray[np.int32]
+    joint_ok: NDArray[np.bool_]
+    box: NDArray[np.int32]
+
+
+def pose_geometry(pixels: Array, bones: NDArray[np.int64]) -> PoseGeometry:
+    """:class:`PoseGeometry` of poses ``(..., J, 2)`` in float pixels (NaN: missing joint).
 
     Parameters
     ----------
-    pixels : (J, 2)
-        One pose in float pixels, NaN for missing joints.
+    pixels : (..., J, 2)
+        Projected poses.
     bones : (B, 2)
         ``(parent, child)`` joint indices.
     """
-    seg = pixels[bones]  # (B, 2, 2)
-    ok = np.isfinite(seg).all(axis=(1, 2)) & (np.abs(seg) < 1e6).all(axis=(1, 2))
-    return _fixed(seg[ok])
+    px = np.asarray(pixels, dtype=np.float64)
+    ok = np.isfinite(px).all(axis=-1) & (np.abs(np.nan_to_num(px, nan=0.0)) < 1e6).all(axis=-1)
+    fixed = np.rint(np.where(ok[..., None], px, 0.0) * _ONE).astype(np.int32)
+    b = np.asarray(bones, dtype=np.int64).reshape(-1, 2)
+    segments = np.stack([fixed[..., b[:, 0], :], fixed[..., b[:, 1], :]], axis=-2)
+    segment_ok = ok[..., b[:, 0]] & ok[..., b[:, 1]]
+    with np.errstate(invalid="ignore"):
+        lo = np.where(ok[..., None], px, np.inf).min(axis=-2)
+        hi = np.where(ok[..., None], px, -np.inf).max(axis=-2)
+    any_ok = ok.any(axis=-1)[..., None]
+    box = np.concatenate([np.where(any_ok, np.floor(lo), 1), np.where(any_ok, np.ceil(hi), 0)], axis=-1)
+    return PoseGeometry(segments, segment_ok, np.stack([fixed, fixed], axis=-2), ok, box.astype(np.int32))
 
 
-def joint_discs(pixels: Array) -> NDArray[np.int32]:
-    """Zero-length segments ``(J', 2, 2)`` (fixed point) at the finite joints."""
-    ok = np.isfinite(pixels).all(axis=1) & (np.abs(pixels) < 1e6).all(axis=1)
-    p = _fixed(pixels[ok])
-    return np.stack([p, p], axis=1)
+def draw_geometry(frame: NDArray[np.uint8], g: PoseGeometry, index: tuple[int, ...], color: BGR, bone_px: int,
+                  joint_px: int, offset: tuple[int, int] = (0, 0)) -> None:
+    """Draw pose ``g[index]`` (bones, then joint discs on top) into ``frame`` in place, shifted by ``-offset`` px."""
+    seg = g.segments[index][g.segment_ok[index]]
+    disc = g.joints[index][g.joint_ok[index]]
+    if offset != (0, 0):
+        shift = np.array(offset, dtype=np.int32) << SHIFT
+        seg, disc = seg - shift, disc - shift
+    if len(seg):
+        cv2.polylines(frame, seg, False, color, bone_px, cv2.LINE_8, SHIFT)
+    if len(disc) and joint_px > 0:
+        cv2.polylines(frame, disc, False, color, joint_px, cv2.LINE_8, SHIFT)
 
 
 def draw_pose(frame: NDArray[np.uint8], pixels: Array, bones: NDArray[np.int64], color: BGR,
               bone_px: int, joint_px: int) -> None:
-    """Draw one pose (bones, then joint discs on top) into ``frame``, in place."""
-    seg = bone_segments(pixels, bones)
-    if len(seg):
-        cv2.polylines(frame, seg, False, color, bone_px, cv2.LINE_8, SHIFT)
-    discs = joint_discs(pixels)
-    if len(discs) and joint_px > 0:
-        cv2.polylines(frame, discs, False, color, joint_px, cv2.LINE_8, SHIFT)
+    """Draw one pose ``(J, 2)`` (float pixels) into ``frame``, in place."""
+    draw_geometry(frame, pose_geometry(pixels, bones), (), color, bone_px, joint_px)
 
 
 def ghost_steps(horizon: int, ghosts: int) -> NDArray[np.int64]:
@@ -115,42 +157,31 @@ def ghost_steps(horizon: int, ghosts: int) -> NDArray[np.int64]:
     return np.unique(np.rint(np.linspace(horizon / n - 1, horizon - 1, n)).astype(np.int64))
 
 
-def draw_forecast(frame: NDArray[np.uint8], steps: Array, bones: NDArray[np.int64], style: Style) -> None:
-    """Draw forecast poses ``(S, J, 2)`` (nearest first), fading with their horizon.
+def draw_forecast(frame: NDArray[np.uint8], g: PoseGeometry, row: int, individual: int, style: Style) -> None:
+    """Draw the forecast steps ``g[row, :, individual]`` (nearest first), fading with their horizon.
 
     The farthest step is blended at opacity ``style.fade_to``, the nearest
     drawn opaque, the others in between; farther steps are drawn first so
     nearer ones stay on top. Each blend touches only the bounding box of
     its own pose (plus the line width), a few thousand pixels.
     """
-    n = len(steps)
+    n = g.box.shape[1]
     pad = max(style.bone_px, style.joint_px) // 2 + 2
+    h, w = frame.shape[:2]
     for k in range(n - 1, -1, -1):
         alpha = 1.0 if n == 1 else 1.0 - (1.0 - style.fade_to) * k / (n - 1)
+        index = (row, k, individual)
         if alpha >= 1.0:
-            draw_pose(frame, steps[k], bones, style.predicted, style.bone_px, style.joint_px)
+            draw_geometry(frame, g, index, style.predicted, style.bone_px, style.joint_px)
             continue
-        box = _box(steps[k], pad, frame.shape)
-        if box is None:
+        bx0, by0, bx1, by1 = (int(v) for v in g.box[index])
+        x0, y0, x1, y1 = max(bx0 - pad, 0), max(by0 - pad, 0), min(bx1 + pad + 1, w), min(by1 + pad + 1, h)
+        if x0 >= x1 or y0 >= y1:
             continue
-        x0, y0, x1, y1 = box
         roi = frame[y0:y1, x0:x1]
         layer = roi.copy()
-        draw_pose(layer, steps[k] - np.array([x0, y0], dtype=np.float64), bones, style.predicted,
-                  style.bone_px, style.joint_px)
+        draw_geometry(layer, g, index, style.predicted, style.bone_px, style.joint_px, (x0, y0))
         cv2.addWeighted(layer, alpha, roi, 1.0 - alpha, 0.0, dst=roi)
-
-
-def _box(pixels: Array, pad: int, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
-    """Bounding box ``(x0, y0, x1, y1)`` of the finite points, padded and clipped to the frame."""
-    finite = pixels[np.isfinite(pixels).all(axis=-1)]
-    if finite.size == 0:
-        return None
-    h, w = shape[:2]
-    x0, y0 = np.floor(finite.min(axis=0)).astype(int) - pad
-    x1, y1 = np.ceil(finite.max(axis=0)).astype(int) + pad + 1
-    x0, y0, x1, y1 = max(int(x0), 0), max(int(y0), 0), min(int(x1), w), min(int(y1), h)
-    return None if x0 >= x1 or y0 >= y1 else (x0, y0, x1, y1)
 
 
 def draw_label(frame: NDArray[np.uint8], text: str, color: BGR) -> None:

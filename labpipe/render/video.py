@@ -46,8 +46,8 @@ from numpy.typing import NDArray
 
 from labpipe.errors import InputError, LabpipeError
 from labpipe.render.predictions import Prediction
-from labpipe.render.draw import Style, draw_forecast, draw_label, draw_outlines, draw_pose, ghost_steps, \
-    region_outlines
+from labpipe.render.draw import PoseGeometry, Style, draw_forecast, draw_geometry, draw_label, draw_outlines, \
+    ghost_steps, pose_geometry, region_outlines
 from labpipe.render.predictions import check_matches, placed_positions, rows_by_frame
 from labpipe.render.views import Projector
 from labpipe.session import Session, atomic_write
@@ -172,20 +172,18 @@ class RenderResult:
 
 @dataclass
 class Overlay:
-    """Everything drawn on one video, computed once: pixels of every pose and of the regions.
+    """Everything drawn on one video, computed once: geometry of every pose and of the regions.
 
     Build it with :func:`build_overlay`; :meth:`draw` paints one video frame.
 
     Attributes
     ----------
-    observed_px : (T, I, J, 2)
-        Observed joints of every session frame, pixels.
-    forecast_px : (N, S, I, J, 2) or None
-        The drawn forecast steps (:func:`~labpipe.render.draw.ghost_steps`) of every row, pixels.
+    observed : PoseGeometry
+        Observed poses, leading axes ``(T, I)``.
+    forecast : PoseGeometry or None
+        The drawn forecast steps (:func:`~labpipe.render.draw.ghost_steps`), leading axes ``(N, S, I)``.
     forecast_row : (T,)
         Row of the forecast made at each session frame, -1 for none.
-    bones : (B, 2)
-        Bones as ``(parent, child)`` joint indices.
     outlines
         Region outlines (fixed-point pixels).
     times : (T,)
@@ -194,10 +192,9 @@ class Overlay:
         Colours and sizes.
     """
 
-    observed_px: NDArray[np.float64]
-    forecast_px: NDArray[np.float64] | None
+    observed: PoseGeometry
+    forecast: PoseGeometry | None
     forecast_row: NDArray[np.int64]
-    bones: NDArray[np.int64]
     outlines: list[NDArray[np.int32]]
     times: NDArray[np.float64]
     style: Style = field(default_factory=Style)
@@ -211,36 +208,37 @@ class Overlay:
             draw_label(frame, f"t {self.times[k]:.2f} s  frame {k}" if k >= 0 else "no pose", st.text)
         posed = forecast = False
         if k >= 0:
+            n_ind = self.observed.joint_ok.shape[1]
             row = self.forecast_row[k]
-            if self.forecast_px is not None and row >= 0:
-                for i in range(self.forecast_px.shape[2]):
-                    draw_forecast(frame, self.forecast_px[row, :, i], self.bones, st)
+            if self.forecast is not None and row >= 0:
+                for i in range(n_ind):
+                    draw_forecast(frame, self.forecast, int(row), i, st)
                 forecast = True
-            for i in range(self.observed_px.shape[1]):
-                draw_pose(frame, self.observed_px[k, i], self.bones, st.observed, st.bone_px, st.joint_px)
-            posed = bool(np.isfinite(self.observed_px[k]).any())
+            for i in range(n_ind):
+                draw_geometry(frame, self.observed, (k, i), st.observed, st.bone_px, st.joint_px)
+            posed = bool(self.observed.joint_ok[k].any())
         return posed, forecast
 
 
 def build_overlay(session: Session, project: Projector, prediction: Prediction | None = None,
                   regions: Sequence = (), style: Style | None = None,
                   source: str = "<prediction>") -> Overlay:
-    """Project every pose, forecast step and region once (vectorised over all frames)."""
+    """Project every pose, forecast step and region once, and turn them into drawing geometry (vectorised)."""
     style = style or Style()
-    observed = project(session.keypoints)
-    forecast_px = None
+    bones = np.array(session.skeleton.bones, dtype=np.int64).reshape(-1, 2)
+    observed = pose_geometry(project(session.keypoints), bones)
+    forecast = None
     rows = np.full(session.n_frames, -1, dtype=np.int64)
     if prediction is not None:
         step = check_matches(session, prediction, source)
         placed = placed_positions(session, prediction, step)
         chosen = ghost_steps(placed.shape[1], style.ghosts)
-        forecast_px = project(placed[:, chosen])
+        forecast = pose_geometry(project(placed[:, chosen]), bones)
         rows = rows_by_frame(session, prediction, step)
     plane = np.nanmedian(session.keypoints.reshape(-1, session.n_dims), axis=0) if np.isfinite(
         session.keypoints).any() else None
     outlines = region_outlines(regions, project, plane)
-    bones = np.array(session.skeleton.bones, dtype=np.int64).reshape(-1, 2)
-    return Overlay(observed, forecast_px, rows, bones, outlines, session.timestamps, style)
+    return Overlay(observed, forecast, rows, outlines, session.timestamps, style)
 
 
 def _decoded(path: Path, depth: int = 8) -> Iterator[NDArray[np.uint8]]:
