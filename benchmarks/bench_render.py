@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 from labpipe.live.rules import CircleRegion, PolygonRegion
 from labpipe.render import PixelView, baseline_prediction, render_overlay

@@ -14,8 +14,8 @@ from labpipe.cli.main import main
 from labpipe.errors import InputError, LabpipeError
 from labpipe.live.rules import CircleRegion
 from labpipe.predict import Prediction, write_prediction
-from labpipe.render import (CameraView, PixelView, RenderRequest, Style, VideoInfo, baseline_prediction, fit_ortho,
-                            frame_map, prediction_errors, probe_video, read_prediction, render_files, render_overlay)
+from labpipe.render import (CameraView, PixelView, Style, VideoInfo, baseline_prediction, fit_ortho,
+                            frame_map, prediction_errors, probe_video, read_prediction, render_overlay)
 from labpipe.render.draw import ghost_steps
 from labpipe.render.synthetic import synthetic_session, write_synthetic_video
 from labpipe.session import Session, write_session
