@@ -33,7 +33,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from numpy.typing import ArrayLike, NDArray
@@ -172,9 +172,10 @@ def filmstrip(rows: Mapping[str, Array], times_ms: Sequence[float], bones: Seque
     axes
         The two session axes drawn (default x and z: a side view).
 
-    All panels share one scale (equal aspect); each row is centred on its
-    mean position over the horizon, so a body that travels moves across
-    its row and one that stays put stays in the middle.
+    All panels share one scale (equal aspect), set by the ground truth, and
+    one centre: the truth's mean position over the horizon. A forecast that
+    drifts or blows up therefore shows as such, cut off at its panel's edge
+    rather than shrinking every other panel.
     """
     labels = list(rows)
     if not labels:
@@ -184,36 +185,39 @@ def filmstrip(rows: Mapping[str, Array], times_ms: Sequence[float], bones: Seque
     for k, p in poses.items():
         if p.shape[0] != n_c:
             raise LabpipeError(f"{k}: {p.shape[0]} poses for {n_c} columns")
-    # Each row is centred on its mean over the whole horizon (so travel along the horizon shows), and every
-    # panel gets one half-size: the largest distance of any joint from its row's centre.
-    centres = {k: np.broadcast_to(np.nanmean(p, axis=(0, 1), keepdims=True), p.shape[:1] + (1, 2))
-               for k, p in poses.items()}
-    half = max(float(np.nanmax(np.abs(p - centres[k]))) for k, p in poses.items()) * 1.1 or 1.0
-    # One axes holding every panel (row r, column c centred at (2 half c, -2 half r)): a grid of
-    # subplots would cost a layout pass per panel, ten times the drawing itself.
+    truth = poses[labels[0]]
+    centre = np.nanmean(truth, axis=(0, 1))
+    if not np.isfinite(centre).all():
+        raise LabpipeError(f"{labels[0]}: no finite joint to centre the filmstrip on")
+    half = float(np.nanmax(np.abs(truth - centre))) * 1.25 or 1.0
+    # One axes holding every panel (row r, column c centred at (2 half c, -2 half r)), each panel's
+    # lines clipped to its own square: a grid of subplots would cost a layout pass per panel.
     fig = new_figure(1.3 * n_c + 1.4, 1.3 * len(labels) + 0.7)
     ax = fig.add_subplot()
     seg_index = np.array(bones, dtype=int).reshape(-1, 2)
     step = 2.0 * half
     for r, label in enumerate(labels):
         colour = TRUTH if r == 0 else _colour(r - 1)
-        shift = np.stack([np.arange(n_c) * step, np.full(n_c, -r * step)], axis=1)[:, None, :]  # (C, 1, 2)
-        p = poses[label] - centres[label] + shift                                              # (C, J, 2)
-        segs = p[:, seg_index].reshape(-1, 2, 2)
-        ok = np.isfinite(segs).all(axis=(1, 2))
-        ax.add_collection(LineCollection(segs[ok], colors=colour, linewidths=1.6))
-        ax.plot(p[..., 0].ravel(), p[..., 1].ravel(), "o", ms=2.2, color=colour, ls="none")
+        for c in range(n_c):
+            offset = np.array([c * step, -r * step])
+            p = poses[label][c] - centre + offset                                    # (J, 2)
+            box = Rectangle(offset - 0.48 * step, 0.96 * step, 0.96 * step, facecolor="none",
+                            edgecolor="#cccccc", linewidth=0.8)
+            ax.add_patch(box)
+            segs = p[seg_index]
+            lines = LineCollection(segs[np.isfinite(segs).all(axis=(1, 2))], colors=colour, linewidths=1.6)
+            ax.add_collection(lines)
+            (dots,) = ax.plot(p[:, 0], p[:, 1], "o", ms=2.2, color=colour, ls="none")
+            lines.set_clip_path(box)
+            dots.set_clip_path(box)
         ax.text(-0.55 * step, -r * step, label, rotation=90, ha="right", va="center", fontsize=8)
     for c in range(n_c):
         ax.text(c * step, 0.55 * step, f"{times_ms[c]:.0f} ms", ha="center", va="bottom", fontsize=8)
-    frames = [((c - 0.5) * step, (-r - 0.5) * step) for r in range(len(labels)) for c in range(n_c)]
-    ax.add_collection(PatchCollection([Rectangle(xy, step * 0.96, step * 0.96) for xy in frames],
-                                      facecolor="none", edgecolor="#cccccc", linewidth=0.8))
     ax.set_xlim(-0.6 * step, (n_c - 0.4) * step)
     ax.set_ylim((-len(labels) + 0.4) * step, 0.75 * step)
     ax.set_aspect("equal")
     ax.set_axis_off()
-    ax.set_title(f"{axis_names[axes[0]]} (right), {axis_names[axes[1]]} (up); each row centred on its mean",
+    ax.set_title(f"{axis_names[axes[0]]} (right), {axis_names[axes[1]]} (up); centred on the truth's mean",
                  fontsize=8, y=-0.02, va="top")
     if title:
         fig.suptitle(title, fontsize=10)

@@ -524,7 +524,7 @@ def _error_parts(session_name: str, session: Session, summaries: Mapping[str, An
             for m, s in summaries.items()]
     curves = {m: {float(ms[i]): float(s.by_horizon[i]) for i in range(len(ms))} for m, s in summaries.items()}
     return "\n".join([
-        html_table(["", *(f"{ms[i]:g} ms" for i in pick), "mean"], rows),
+        html_table(["", *(f"{ms[i]:g} ms" for i in pick), f"mean 0–{ms[-1]:g} ms"], rows),
         figure_html(error_vs_horizon(curves, session.units, f"{session_name}: error against horizon"),
                     "Mean per-joint position error against horizon."),
         figure_html(per_joint_error({m: s.by_joint for m, s in summaries.items()}, session.skeleton.joint_names,
@@ -589,11 +589,17 @@ def _strip_axes(session: Session) -> tuple[int, int]:
 
 
 def _table_horizons(ms: np.ndarray) -> list[int]:
-    """Columns for an error table: the paper's horizons where present, else up to 8 evenly spread."""
+    """Columns for an error table: the paper's horizons where present (then whole seconds beyond,
+    up to four of them, the last step included), else up to 8 evenly spread."""
     paper = [80, 160, 320, 400, 560, 640, 720, 1000]
     found = [int(np.flatnonzero(np.isclose(ms, p))[0]) for p in paper if np.isclose(ms, p).any()]
     if len(found) >= 3:
-        return found
+        beyond = [int(np.flatnonzero(np.isclose(ms, t))[0]) for t in np.arange(2000, ms[-1] + 1, 1000)
+                  if np.isclose(ms, t).any()]
+        if beyond or ms[-1] > 1000:
+            beyond = sorted(set(np.array(beyond)[np.linspace(0, len(beyond) - 1, min(4, len(beyond))).astype(int)]
+                                .tolist() + [len(ms) - 1])) if beyond else [len(ms) - 1]
+        return found + [b for b in beyond if b not in found]
     return sorted(set(np.linspace(0, len(ms) - 1, min(8, len(ms))).round().astype(int).tolist()))
 
 
