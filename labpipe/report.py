@@ -3,8 +3,9 @@
 Inputs are files and folders, sorted by what they are
 (:func:`collect_inputs`): a folder with ``model.json`` is a model bundle;
 an HDF5 file whose ``format`` is ``labpipe-prediction`` is a prediction
-file (``labpipe predict``); any other HDF5 file is a session; any other
-folder (a batch's output, say) is searched for all three. A rig file and
+file (``labpipe predict``), one whose ``format`` is ``labpipe-session`` a
+session; any other folder (a batch's output, say) is searched for all
+three, passing over other HDF5 files (a tracker's own output). A rig file and
 ``docs/benchmarks.md`` may be added.
 
 Sections, each present when its inputs are:
@@ -47,6 +48,7 @@ import numpy as np
 from labpipe import __version__
 from labpipe.errors import InputError, LabpipeError
 from labpipe.render.predictions import PREDICTION_FORMAT, Prediction
+from labpipe.session import FORMAT_NAME as SESSION_FORMAT
 from labpipe.session import Session, atomic_write
 
 MS_HEADER = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*ms\s*$")
@@ -114,7 +116,13 @@ def collect_inputs(paths: Iterable[str | Path], **options: Any) -> ReportInputs:
         if path.suffix.lower() not in (".h5", ".hdf5") and not searched:
             raise InputError(path, "not a session, prediction (.h5) or bundle folder (with model.json)")
         kind = _h5_format(path)
-        (found.predictions if kind == PREDICTION_FORMAT else found.sessions).append(path)
+        if kind == PREDICTION_FORMAT:
+            found.predictions.append(path)
+        elif kind == SESSION_FORMAT:
+            found.sessions.append(path)
+        elif not searched:  # a tracker's own HDF5 (DeepLabCut ...) found in a folder is passed over
+            raise InputError(path, f"is HDF5 but neither a labpipe session nor a prediction file (format {kind!r}); "
+                                   "ingest it first (labpipe ingest)")
 
     for p in paths:
         add(Path(p), False)

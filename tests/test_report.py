@@ -137,3 +137,18 @@ def test_cli_report_and_clean_errors(demo_like: Path, tmp_path: Path):
     assert r.exit_code == 1 and r.output.startswith("error: ") and "missing.h5: no such file" in r.output
     with pytest.raises(InputError, match="not a session, prediction"):
         collect_inputs([REPO / "README.md"])
+
+
+def test_batch_folders_pass_over_foreign_hdf5(demo_like: Path, tmp_path: Path):
+    import h5py
+    import shutil
+
+    batch = tmp_path / "batch"
+    (batch / "sub").mkdir(parents=True)
+    shutil.copy(demo_like / "mouse.h5", batch / "sub" / "mouse.h5")
+    with h5py.File(batch / "tracker_output.h5", "w") as f:  # e.g. a DeepLabCut file left beside the results
+        f["df_with_missing"] = np.zeros(3)
+    found = collect_inputs([batch])
+    assert [p.name for p in found.sessions] == ["mouse.h5"] and not found.predictions
+    with pytest.raises(InputError, match="neither a labpipe session nor a prediction file"):
+        collect_inputs([batch / "tracker_output.h5"])
