@@ -196,8 +196,21 @@ class PolygonRegion:
         return np.sqrt(np.min(dx * dx + dy * dy, axis=-1))
 
 
+class _Round:
+    """Inside and distance of a disc or ball (``centre``, ``radius``) on the region's axes."""
+
+    centre: Array
+    radius: float
+
+    def inside(self, points: Array) -> NDArray[np.bool_]:
+        return _sq_norm(points - self.centre) < self.radius * self.radius
+
+    def distance(self, points: Array) -> Array:
+        return np.abs(np.sqrt(_sq_norm(points - self.centre)) - self.radius)
+
+
 @dataclass(frozen=True, eq=False)
-class CircleRegion:
+class CircleRegion(_Round):
     """A disc on two axes: ``centre (2,)`` and ``radius``, session units."""
 
     name: str
@@ -216,15 +229,9 @@ class CircleRegion:
     def dims(self) -> int:
         return 2
 
-    def inside(self, points: Array) -> NDArray[np.bool_]:
-        return _sq_norm(points - self.centre) < self.radius * self.radius
-
-    def distance(self, points: Array) -> Array:
-        return np.abs(np.sqrt(_sq_norm(points - self.centre)) - self.radius)
-
 
 @dataclass(frozen=True, eq=False)
-class SphereRegion:
+class SphereRegion(_Round):
     """A ball in 3-D: ``centre (3,)`` (x, y, z) and ``radius``, session units."""
 
     name: str
@@ -241,12 +248,6 @@ class SphereRegion:
     @property
     def dims(self) -> int:
         return 3
-
-    def inside(self, points: Array) -> NDArray[np.bool_]:
-        return _sq_norm(points - self.centre) < self.radius * self.radius
-
-    def distance(self, points: Array) -> Array:
-        return np.abs(np.sqrt(_sq_norm(points - self.centre)) - self.radius)
 
 
 @dataclass(frozen=True, eq=False)
