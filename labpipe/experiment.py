@@ -41,6 +41,7 @@ Schema (documented with examples in ``docs/experiments.md``)::
     augment_mirror = false     # mirror half of each batch left-right (liex canonical features)
     augment_speed = []         # [low, high]: play each training window at a random speed (log-uniform)
     horizon_weighting = "none" # none | zero_velocity (position loss: each frame relative to zero-velocity's error)
+    ema = 0.0                  # > 0: validate and keep an exponential moving average of the weights (decay per step)
 
 Validation windows always come from the training subjects (held-out
 blocks or the tail of each training sequence), never from the test subject: the
@@ -81,6 +82,7 @@ class Training:
     augment_mirror: bool = False
     augment_speed: tuple = ()
     horizon_weighting: str = "none"
+    ema: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -170,6 +172,8 @@ def _parse(raw: dict[str, Any], path: Path) -> Experiment:
     if sp and (len(sp) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in sp)
                or sp[0] > sp[1]):
         raise InputError(path, f"[training] augment_speed must be [low, high] with 0 < low <= high, found {sp!r}")
+    if not 0.0 <= training.ema < 1.0:
+        raise InputError(path, f"[training] ema must be in [0, 1), found {training.ema!r}")
     if training.horizon_weighting not in ("none", "zero_velocity"):
         raise InputError(path, f"[training] horizon_weighting must be 'none' or 'zero_velocity', "
                                f"found {training.horizon_weighting!r}")

@@ -21,6 +21,9 @@ The loop (``train``):
   "zero_velocity"`` divides each predicted frame's error by zero-velocity's
   on the training data (:func:`zero_velocity_frame_weights`), so that every
   horizon counts alike, as in the benchmark's columns;
+* ``ema = 0.999`` (0: off) keeps an exponential moving average of the
+  weights, updated after every step; the average is what is validated and
+  kept (less variance than the last step's weights on small data);
 * after each epoch the loss on a fixed set of validation windows (drawn
   once, with the experiment's seed, from the held-out tails of the training
   sequences) decides the best epoch and early stopping;
@@ -35,6 +38,7 @@ algorithms are requested; CUDA kernels may still differ in the last bits).
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import time
@@ -189,6 +193,11 @@ def train(
         loss_w = zero_velocity_frame_weights(data, t_in, t_out, exp.seed + 2).to(dev)
     opt = (torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay) if cfg.weight_decay > 0
            else torch.optim.Adam(model.parameters(), lr=cfg.lr))
+    ema = None  # exponential moving average of the weights: what is validated and kept when cfg.ema > 0
+    if cfg.ema > 0:
+        ema = copy.deepcopy(model)
+        for p in ema.parameters():
+            p.requires_grad_(False)
     rng = np.random.default_rng(exp.seed)
     curve: list[dict[str, Any]] = []
     best, best_epoch, best_state, start_epoch = float("inf"), -1, None, 0
@@ -199,6 +208,8 @@ def train(
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         best_state = state["best_model"]
+        if ema is not None:
+            ema.load_state_dict(state.get("ema", state["model"]))
         torch.set_rng_state(state["torch_rng"])
         extra = json.loads((out_dir / RNG_STATE).read_text())
         rng.bit_generator.state = extra["numpy_rng"]
@@ -228,16 +239,21 @@ def train(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
             opt.step()
+            if ema is not None:
+                with torch.no_grad():
+                    for pe, pm in zip(ema.parameters(), model.parameters()):
+                        pe.lerp_(pm, 1.0 - cfg.ema)
             running += (loss.item() - running) / (it + 1)
             n_windows += cfg.batch_size
             if progress is not None:
                 progress(epoch, it + 1, cfg.iterations_per_epoch, running, curve[-1]["validation"] if curve else None)
-        val = validation_loss(model, val_windows, t_in, cfg.loss, weights=loss_w, positions=to_pos)
+        scored = ema if ema is not None else model
+        val = validation_loss(scored, val_windows, t_in, cfg.loss, weights=loss_w, positions=to_pos)
         curve.append({"epoch": epoch, "train": running, "validation": val})
         if val < best:
             best, best_epoch = val, epoch
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        _save_checkpoint(out_dir, model, opt, best_state, rng, curve, best, best_epoch)
+            best_state = {k: v.detach().clone() for k, v in scored.state_dict().items()}
+        _save_checkpoint(out_dir, model, opt, best_state, rng, curve, best, best_epoch, ema)
         if progress is not None:
             progress(epoch, cfg.iterations_per_epoch, cfg.iterations_per_epoch, running, val)
     wall = time.perf_counter() - t0
@@ -287,17 +303,17 @@ def validation_loss(model: torch.nn.Module, windows: torch.Tensor, t_in: int, lo
     return total / len(windows)
 
 
-def _save_checkpoint(out_dir, model, opt, best_state, rng, curve, best, best_epoch) -> None:
+def _save_checkpoint(out_dir, model, opt, best_state, rng, curve, best, best_epoch, ema=None) -> None:
     tmp = out_dir / f".{CHECKPOINT}.{os.getpid()}.tmp"
-    torch.save(
-        {
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "best_model": best_state,
-            "torch_rng": torch.get_rng_state(),
-        },
-        tmp,
-    )
+    state = {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "best_model": best_state,
+        "torch_rng": torch.get_rng_state(),
+    }
+    if ema is not None:
+        state["ema"] = ema.state_dict()
+    torch.save(state, tmp)
     extra = {"numpy_rng": rng.bit_generator.state, "curve": curve, "best": best, "best_epoch": best_epoch}
     tmp_json = out_dir / f".{RNG_STATE}.{os.getpid()}.tmp"
     tmp_json.write_text(json.dumps(extra, default=int))

@@ -197,3 +197,23 @@ def test_zero_velocity_frame_weights_favour_early_frames(tmp_path: Path):
     data = build_data(load_experiment(_canonical_experiment(tmp_path, root)))
     w = zero_velocity_frame_weights(data, 50, 10, seed=1, count=64).numpy()
     assert w.shape == (10,) and abs(w.mean() - 1) < 1e-5 and np.all(np.diff(w) < 0)
+
+
+def test_ema_weights_are_kept_and_resume_exactly(tmp_path: Path):
+    from test_train import FRAMES, synthetic_mouse
+
+    from labpipe.experiment import load_experiment
+    from labpipe.runner import run_experiment
+
+    root = tmp_path / "liex"
+    (root / "mouse").mkdir(parents=True)
+    for k, (name, n) in enumerate(FRAMES.items()):
+        x = synthetic_mouse(n, k).reshape(n, -1)
+        (root / "mouse" / f"{name}.txt").write_text("".join(" ".join(f"{v:.3f}" for v in r) + " \n" for r in x))
+    p = _canonical_experiment(tmp_path, root)
+    straight = run_experiment(load_experiment(p, {"training.ema": 0.9, "training.max_epochs": 3}), tmp_path / "s")
+    run_experiment(load_experiment(p, {"training.ema": 0.9, "training.max_epochs": 1}), tmp_path / "r")
+    resumed = run_experiment(load_experiment(p, {"training.ema": 0.9, "training.max_epochs": 3}), tmp_path / "r", resume=True)
+    assert resumed.results == straight.results
+    plain = run_experiment(load_experiment(p, {"training.max_epochs": 3}), tmp_path / "p")
+    assert plain.results != straight.results  # the average, not the last step, was kept
