@@ -28,12 +28,14 @@ import argparse
 import hashlib
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -172,7 +174,40 @@ After the kill and the rerun, the {len(ref)} output files under `sessions/` are
     return body, same
 
 
-def scaling(folder: Path, n: int, frames: int) -> str:
+def cpu_jiffies() -> tuple[int, int]:
+    """(busy, total) jiffies of all CPUs since boot, from /proc/stat."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    idle = fields[3] + fields[4]  # idle + iowait
+    return sum(fields) - idle, sum(fields)
+
+
+def wait_quiet(limit_s: float, idle_at_least: float = 0.9) -> float:
+    """Wait (at most ``limit_s``) for a second in which the CPUs are at least 90 % idle; the idle fraction seen."""
+    t0 = time.monotonic()
+    while True:
+        b0, a0 = cpu_jiffies()
+        time.sleep(1.0)
+        b1, a1 = cpu_jiffies()
+        idle = 1 - (b1 - b0) / max(1, a1 - a0)
+        if idle >= idle_at_least or time.monotonic() - t0 > limit_s:
+            return idle
+
+
+def timed_run(path: Path, out: Path, workers: int) -> tuple[float, float, Any]:
+    """Wall seconds of a batch, and the core-seconds *other* processes used meanwhile."""
+    hz = os.sysconf("SC_CLK_TCK")
+    b0, _ = cpu_jiffies()
+    own0 = os.times()
+    t0 = time.perf_counter()
+    s = run_batch(load_batch(path, output=out), workers=workers)
+    wall = time.perf_counter() - t0
+    b1, _ = cpu_jiffies()
+    own1 = os.times()
+    ours = sum(own1[:4]) - sum(own0[:4])  # this process and its (reaped) workers
+    return wall, max(0.0, (b1 - b0) / hz - ours), s
+
+
+def scaling(folder: Path, n: int, frames: int, repeats: int, wait_s: float) -> str:
     make_sessions(folder / "cpu", n, frames=frames, seed=5)
     path = folder / "cpu.toml"
     path.write_text(f'''[batch]
@@ -185,36 +220,45 @@ skeleton = "liex-mouse"
 [batch.clean]
 steps = [{{ step = "jumps", max_speed = 2000 }}, {{ step = "interpolate", max_gap = 5 }}, {{ step = "median", window = 7 }}, {{ step = "savgol", window = 9, order = 3 }}]
 ''')
-    load_before = load1()
     spec = load_batch(path, output=folder / "direct")
-    t0 = time.perf_counter()
-    direct_loop(spec, folder / "direct")
-    t_direct = time.perf_counter() - t0
-    walls = {}
+    direct = []
+    runs: dict[int, list[tuple[float, float, float]]] = {1: [], 2: []}
     stage_sum = {}
-    for w in (1, 2):
+    for k in range(repeats):  # alternate, each after a quiet second; keep the fastest of each
+        wait_quiet(wait_s)
         t0 = time.perf_counter()
-        s = run_batch(load_batch(path, output=folder / f"w{w}"), workers=w)
-        walls[w] = time.perf_counter() - t0
-        stage_sum[w] = sum(d for r in s.results.values() for st, d in r.durations.items() if r.outcomes[st] == RAN)
-        assert s.counts["ok"] == n
-    load_after = load1()
+        direct_loop(spec, folder / "direct")
+        direct.append(time.perf_counter() - t0)
+        for w in (1, 2):
+            idle = wait_quiet(wait_s)
+            out = folder / f"w{w}_{k}"
+            wall, others, s = timed_run(path, out, w)
+            assert s.counts["ok"] == n
+            runs[w].append((wall, others, idle))
+            stage_sum.setdefault(w, sum(d for r in s.results.values() for st, d in r.durations.items()
+                                        if r.outcomes[st] == RAN))
+            shutil.rmtree(out)
+    best = {w: min(r) for w, r in runs.items()}
+    t_direct = min(direct)
     t_start = worker_startup()
-    over_ms = (walls[1] - t_direct) / n * 1000
-    net_ms = (walls[1] - t_direct - t_start) / n * 1000
-    inside_ms = (walls[1] - stage_sum[1]) / n * 1000
+    over_ms = (best[1][0] - t_direct) / n * 1000
+    net_ms = (best[1][0] - t_direct - t_start) / n * 1000
+    inside_ms = (best[1][0] - stage_sum[1]) / n * 1000
+    rows = "\n".join(f"| `run_batch`, {w} worker{'s' if w > 1 else ''} (run {k + 1}) | {wall:.2f} | {others:.2f} | {idle:.0%} |"
+                     for w in (1, 2) for k, (wall, others, idle) in enumerate(runs[w]))
     return f"""`python benchmarks/bench_batch.py` (part scaling): {n} synthetic sessions of {frames} frames,
-ingest -> clean (jumps, interpolate, median 7, Savitzky-Golay 9:3) -> fit; no torch. 1-minute load average
-{load_before:.2f} before, {load_after:.2f} after ({os.cpu_count()} CPUs).
+ingest -> clean (jumps, interpolate, median 7, Savitzky-Golay 9:3) -> fit; no torch; {os.cpu_count()} CPUs shared
+with other users' jobs. Each run starts after a second in which the CPUs were at least 90 % idle (or after
+{wait_s:.0f} s of waiting); "others" is the CPU time other processes took during the run (from /proc/stat).
+1 worker gets both cores' threads, 2 workers one each.
 
-| how | wall s |
-|---|---:|
-| the stage functions in a plain loop, this process | {t_direct:.2f} |
-| `run_batch`, 1 worker process | {walls[1]:.2f} |
-| `run_batch`, 2 worker processes | {walls[2]:.2f} |
+| how | wall s | others, core-s | idle before |
+|---|---:|---:|---:|
+| the stage functions in a plain loop, this process (fastest of {', '.join(f'{d:.2f}' for d in direct)}) | {t_direct:.2f} | | |
+{rows}
 
-- speed-up 2 workers over 1: **{walls[1] / walls[2]:.2f}x**
-- batch machinery per session (1 worker minus plain loop, over {n}; includes starting the worker): **{over_ms:.1f} ms**
+- speed-up 2 workers over 1 (fastest runs): **{best[1][0] / best[2][0]:.2f}x**
+- batch machinery per session (fastest 1-worker run minus plain loop, over {n}; includes starting the worker): **{over_ms:.1f} ms**
 - the same without the one-off worker start ({t_start:.2f} s: spawn, imports, a no-op task): **{net_ms:.1f} ms**
 - the same from the batch's own stage timings (1-worker wall minus the stages' summed durations): {inside_ms:.1f} ms
 """
@@ -251,9 +295,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sessions", type=int, default=200)
     ap.add_argument("--frames", type=int, default=500)
-    ap.add_argument("--scaling-sessions", type=int, default=40)
+    ap.add_argument("--scaling-sessions", type=int, default=48)
     ap.add_argument("--scaling-frames", type=int, default=6000)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3, help="Scaling runs per worker count (fastest kept).")
+    ap.add_argument("--wait-quiet", type=float, default=120.0, help="Seconds to wait for a quiet second before each scaling run.")
     ap.add_argument("--wait-idle", type=float, default=0.0, help="Seconds to wait for a load average below 0.5.")
     ap.add_argument("--part", choices=["all", "study", "scaling"], default="all")
     ap.add_argument("--seed", type=int, default=20261220)
@@ -266,7 +312,7 @@ def main() -> None:
         if args.part in ("all", "scaling"):
             found = wait_idle(args.wait_idle)
             print(f"load {found:.2f} at the start of the scaling part", flush=True)
-            parts.append(scaling(folder, args.scaling_sessions, args.scaling_frames))
+            parts.append(scaling(folder, args.scaling_sessions, args.scaling_frames, args.repeats, args.wait_quiet))
             print(parts[-1], flush=True)
         if args.part in ("all", "study"):
             body, ok = study(folder, args.sessions, args.frames, args.workers, args.seed)
