@@ -55,6 +55,9 @@ RES_GRU_PUBLISHED = {  # Martinez et al.'s Res-GRU, 80-400 ms, as the HMR issue 
     "eating": [0.23, 0.39, 0.62, 0.76],
     "smoking": [0.33, 0.61, 1.05, 1.15],
 }
+#: the model each species' Table 2 rows are reported for, chosen by its validation loss among the
+#: heading-canonical designs (all trained on the same training blocks, validated on the same held-out blocks)
+CHOSEN = {"fish": "fish_hmr_canonical", "mouse": "mouse_hmr_canonical_small_ema"}
 PAPER_TABLE2_HMR = {
     "fish": [0.40, 0.48, 0.44, 0.28, 0.13, 0.12, 0.13, 0.11],
     "mouse": [0.39, 0.44, 0.56, 0.63, 0.69, 0.68, 0.67, 0.70],
@@ -119,6 +122,8 @@ def protocol() -> str:
 
 def animals(train_missing: bool) -> str:
     """Every fish/mouse experiment with a bundle in runs/, beside the non-learned baselines."""
+    from labpipe.protocols import liex as P
+
     parts = [header(), ""]
     for species in ("mouse", "fish"):
         base = load_experiment(EXPERIMENTS / f"{species}_hmr.toml")
@@ -137,6 +142,8 @@ def animals(train_missing: bool) -> str:
         trained = []
         for path in sorted(EXPERIMENTS.glob(f"{species}_*.toml")):
             exp = load_experiment(path)
+            if exp.protocol != "liex":  # e.g. the same animals through the sessions protocol: other test windows
+                continue
             bundle_dir = RUNS / exp.name
             data = base_data if exp.data.get("features", "lie") == "lie" else build_data(exp)
             if not (bundle_dir / "model.json").exists():
@@ -148,15 +155,24 @@ def animals(train_missing: bool) -> str:
             m = bundle.metrics
             trained.append(f"- `{exp.name}` ({exp.data.get('features', 'lie')} features, {bundle.kind} "
                            f"{bundle.model_config.get('hidden_size', '')}): `labpipe train {path.relative_to(REPO)} "
-                           f"-o runs/{exp.name}`; best epoch {m.get('best_epoch', -1) + 1} of {len(bundle.curve)}, "
+                           f"-o runs/{exp.name}`; best epoch {m.get('best_epoch', -1) + 1} of {len(bundle.curve)}"
+                           f"{_best_validation(bundle, exp)}, "
                            f"{m.get('train_wall_s', 0) / 60:.1f} min at {m.get('train_windows_per_s', 0):.0f} windows/s.")
         units = "mm" if species == "mouse" else "au"
-        paper = {name: PAPER_TABLE2_HMR[species] for name in results if "hmr" in name}
+        probe = _reference_metric_probe(base, species)
+        paper = {name: PAPER_TABLE2_HMR[species] for name in (f"{species}_hmr", CHOSEN[species]) if name in results}
         parts += [
-            f"### {species}: test subject {base.data.get('species')}, {len(base_data.test[species])} windows, "
+            f"### {species}: test subject {P.SPLITS[species].test}, {len(base_data.test[species])} windows, "
             f"50 frames in, {t_out} out", "", *trained, "",
+            f"Reported {species} model: `{CHOSEN[species]}`, the lowest validation loss among the canonical "
+            f"designs that share one validation loss. Every design tried is listed; each one's test rows were "
+            f"seen when it finished, so the order of the designs was informed by them.", "",
             format_table(results, base_data.fps, "mpjpe", title=f"mean per-joint position error ({units})"), "",
             format_table(results, base_data.fps, "reference", title="the reference's Table 2 metric (rad)", paper=paper), "",
+            "How the reference metric treats forecasts that are almost exact (the ground truth itself, slightly "
+            "disturbed; position error in " + units + "):", "",
+            format_table(probe, base_data.fps, "reference", title="reference metric of disturbed ground truth (rad)"), "",
+            format_table(probe, base_data.fps, "mpjpe", title=f"their position error ({units})"), "",
         ]
     parts.append(
         "Rows: `zero_velocity`, `constant_velocity` and `kalman` extrapolate the reference's vector (lie features); "
@@ -168,10 +184,41 @@ def animals(train_missing: bool) -> str:
         "The reference metric: per window, the L2 norm over joints 2..J-2 (dims 6..D-1 whose std over the "
         "window exceeds 1e-4) of the difference of the reference's local rotation vectors, in radians, "
         "averaged over the 8 windows (hmr-reference.md section 7). It leaves out the first two joints and "
-        "does not accumulate: judge forecasts by the position error above. Models trained on transport "
-        "features are scored on it by converting their predicted poses to the reference's vector."
+        "does not accumulate: judge forecasts by the position error above. Models trained on transport or "
+        "canonical features are scored on it by converting their predicted poses to the reference's vector. "
+        "That vector measures every bone against the world x-axis and is ill-conditioned where bones point "
+        "near -x (a fifth of the fish test frames): the probe tables show true poses disturbed by about 3 "
+        "units scoring worse than zero-velocity, which copies the last observed vector exactly. A forecast "
+        "that is better in positions can therefore be much worse on this metric, as the canonical rows are."
     )
     return "\n".join(parts)
+
+
+def _best_validation(bundle, exp) -> str:
+    """', validation X (loss)' of the bundle's best epoch."""
+    vals = [c["validation"] for c in bundle.curve]
+    if not vals:
+        return ""
+    t = exp.training
+    what = t.loss + (", frames relative to zero-velocity" if t.horizon_weighting == "zero_velocity" else "")
+    return f", best validation {min(vals):.4f} ({what})"
+
+
+def _reference_metric_probe(exp, species: str) -> dict[str, dict[str, list[float]]]:
+    """The reference metric of the true future poses turned by 2 degrees about z, or with 2 units of noise."""
+    from labpipe.metrics import mpjpe
+    from labpipe.protocols import liex as P
+
+    feats, pos = P.test_windows(exp.resolve(exp.data["root"]), species)
+    n_in = P.SPLITS[species].n_in
+    truth, gt = pos[:, n_in:], feats[:, n_in:]
+    a = np.deg2rad(2.0)
+    rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    noisy = truth + np.random.default_rng(0).normal(scale=2.0, size=truth.shape)
+    out = {}
+    for name, x in (("truth turned by 2 degrees", truth @ rz.T), ("truth + N(0, 2) noise per coordinate", noisy)):
+        out[name] = {"reference": list(P.reference_error(P.rotation_features(x), gt)), "mpjpe": list(mpjpe(x, truth))}
+    return out
 
 
 def h36m() -> str:
