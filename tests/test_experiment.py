@@ -62,6 +62,11 @@ def test_errors_name_the_problem(tmp_path: Path, edit, needle):
 
 
 def test_shipped_benchmark_experiments_parse():
+    from labpipe.experiment import PROTOCOLS
+    from labpipe.tomlfile import load_toml
+
     for p in sorted((REPO / "benchmarks" / "experiments").glob("*.toml")):
+        if "batch" in load_toml(p):  # `labpipe batch` files live beside the experiments; they are not experiments
+            continue
         e = load_experiment(p)
-        assert e.protocol in ("liex", "h36m")
+        assert e.protocol in PROTOCOLS
