@@ -50,6 +50,7 @@ def run(frames: int, rounds: int) -> dict:
                CircleRegion("corner", [1100.0, 150.0], 80.0))
     view = PixelView(SIZE)
     times: dict[str, list[float]] = {"baseline": [], "overlay": []}
+    cpu: dict[str, list[float]] = {"baseline": [], "overlay": []}  # both threads' CPU seconds: load-insensitive
     draw_s: list[float] = []
     load_before = load()
     with tempfile.TemporaryDirectory() as tmp:
@@ -58,16 +59,20 @@ def run(frames: int, rounds: int) -> dict:
         render_overlay(session, out, view, video=video, draw=False)  # warm-up: page cache, codec init
         for _ in range(rounds):
             for name in ("baseline", "overlay"):
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 res = render_overlay(session, out, view, prediction=pred, video=video, regions=regions,
                                      draw=name == "overlay")
                 times[name].append(time.perf_counter() - t)
+                cpu[name].append(time.process_time() - c)
                 assert res.n_frames == frames
                 if name == "overlay":
                     draw_s.append(res.draw_seconds)
     base, over = statistics.median(times["baseline"]), statistics.median(times["overlay"])
     return {"frames": frames, "rounds": rounds, "baseline_s": base, "overlay_s": over,
             "baseline_fps": frames / base, "overlay_fps": frames / over, "overhead": over / base - 1.0,
+            "best_overhead": min(times["overlay"]) / min(times["baseline"]) - 1.0,
+            "cpu_baseline_ms": 1000 * statistics.median(cpu["baseline"]) / frames,
+            "cpu_overlay_ms": 1000 * statistics.median(cpu["overlay"]) / frames,
             "draw_ms_per_frame": 1000.0 * statistics.median(draw_s) / frames,
             "all": times, "load_before": load_before, "load_after": load()}
 
@@ -92,9 +97,15 @@ def body(r: dict) -> str:
         "",
         *rows,
         "",
-        f"Drawing adds **{100 * r['overhead']:.1f} %** to decode + encode (target at most 25 %); the overlay runs "
-        f"at **{r['overlay_fps']:.0f} frames/s** end to end (target at least 100); drawing alone takes "
-        f"{r['draw_ms_per_frame']:.2f} ms per frame.",
+        f"Drawing adds **{100 * r['overhead']:.1f} %** to decode + encode, medians ({100 * r['best_overhead']:.1f} % "
+        f"between the fastest rounds; target at most 25 %); the overlay runs at **{r['overlay_fps']:.0f} frames/s** "
+        f"end to end (target at least 100). Drawing alone takes {r['draw_ms_per_frame']:.2f} ms per frame, "
+        f"{100 * r['draw_ms_per_frame'] / (1000 * r['baseline_s'] / r['frames']):.0f} % of the baseline's "
+        f"{1000 * r['baseline_s'] / r['frames']:.2f} ms: what it would add if nothing overlapped it (decoding runs "
+        "on a second thread, so part of it hides behind the decoder and the two pipelines differ by less than "
+        "their round-to-round spread). In CPU time (both threads, which other processes on the machine do not "
+        f"inflate as they do wall time): {r['cpu_baseline_ms']:.2f} ms per frame plain, {r['cpu_overlay_ms']:.2f} ms "
+        f"with the overlay, **{100 * (r['cpu_overlay_ms'] / r['cpu_baseline_ms'] - 1):.1f} %** more.",
     ])
 
 

@@ -49,8 +49,8 @@ class Style:
         Colours, BGR.
     background
         Canvas colour when there is no video.
-    bone_px, joint_px
-        Line thickness of bones and diameter of joint discs.
+    bone_px, joint_px, region_px
+        Line thickness of bones, diameter of joint discs, width of region outlines.
     ghosts
         At most this many forecast steps are drawn, evenly spread over the
         horizon and always including its last step.
@@ -68,6 +68,7 @@ class Style:
     background: BGR = (40, 40, 40)
     bone_px: int = 3
     joint_px: int = 9
+    region_px: int = 3
     ghosts: int = 5
     fade_to: float = 0.25
     label: bool = True
@@ -161,9 +162,10 @@ def draw_forecast(frame: NDArray[np.uint8], g: PoseGeometry, row: int, individua
     """Draw the forecast steps ``g[row, :, individual]`` (nearest first), fading with their horizon.
 
     The farthest step is blended at opacity ``style.fade_to``, the nearest
-    drawn opaque, the others in between; farther steps are drawn first so
-    nearer ones stay on top. Each blend touches only the bounding box of
-    its own pose (plus the line width), a few thousand pixels.
+    drawn opaque (with joint discs; the faded ones are bones only), the
+    others in between; farther steps are drawn first so nearer ones stay on
+    top. Each blend touches only the bounding box of its own pose (plus the
+    line width), a few thousand pixels.
     """
     n = g.box.shape[1]
     pad = max(style.bone_px, style.joint_px) // 2 + 2
@@ -180,7 +182,9 @@ def draw_forecast(frame: NDArray[np.uint8], g: PoseGeometry, row: int, individua
             continue
         roi = frame[y0:y1, x0:x1]
         layer = roi.copy()
-        draw_geometry(layer, g, index, style.predicted, style.bone_px, style.joint_px, (x0, y0))
+        # Faded steps are drawn as bones only: joint discs on every ghost would clutter the picture
+        # (and double the drawing work); the nearest step, opaque, has them.
+        draw_geometry(layer, g, index, style.predicted, style.bone_px, 0, (x0, y0))
         cv2.addWeighted(layer, alpha, roi, 1.0 - alpha, 0.0, dst=roi)
 
 
@@ -193,10 +197,24 @@ def draw_label(frame: NDArray[np.uint8], text: str, color: BGR) -> None:
 
 
 def draw_outlines(frame: NDArray[np.uint8], outlines: Sequence[NDArray[np.int32]], color: BGR,
-                  thickness: int = 2) -> None:
-    """Draw precomputed closed outlines (fixed point, see :func:`region_outlines`) in one call."""
-    if outlines:
-        cv2.polylines(frame, list(outlines), True, color, thickness, cv2.LINE_8, SHIFT)
+                  thickness: int = 3) -> None:
+    """Draw precomputed closed outlines (fixed point, see :func:`region_outlines`), ``thickness`` px wide.
+
+    A thick OpenCV line is rasterised as a filled polygon per segment, ten
+    times the cost of a 1-px one; the outlines (long, and many segments
+    after subdivision) are drawn instead as 1-px copies shifted by up to
+    ``thickness // 2`` px along x and along y, so the band is as wide in every
+    direction.
+    """
+    if not outlines:
+        return
+    contours = list(outlines)
+    first = -((max(1, thickness) - 1) // 2)  # copies centred on the true outline
+    shifts = {(0, 0)} | {(k, 0) for k in range(first, first + thickness)} | {(0, k) for k in range(first, first + thickness)}
+    for dx, dy in sorted(shifts):
+        d = np.array([dx, dy], dtype=np.int32) * (1 << SHIFT)
+        cv2.polylines(frame, contours if (dx, dy) == (0, 0) else [c + d for c in contours], True, color, 1,
+                      cv2.LINE_8, SHIFT)
 
 
 def region_outlines(regions, project, plane: Array | None = None, samples: int = 64) -> list[NDArray[np.int32]]:

@@ -203,7 +203,7 @@ class Overlay:
         """Draw session frame ``k`` (-1: nothing but regions) onto ``frame``; (posed, forecast) drawn."""
         st = self.style
         # Bottom to top: regions, label, forecast, observed pose (what matters most stays visible).
-        draw_outlines(frame, self.outlines, st.region)
+        draw_outlines(frame, self.outlines, st.region, st.region_px)
         if st.label:
             draw_label(frame, f"t {self.times[k]:.2f} s  frame {k}" if k >= 0 else "no pose", st.text)
         posed = forecast = False
