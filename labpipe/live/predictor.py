@@ -190,6 +190,18 @@ class _LiexCodec:
         self.lengths.reset()
 
 
+def _heading_pitch(d: NDArray[np.float64]) -> tuple[float, float]:
+    """Yaw and pitch (radians) of the first bone ``d`` (joint 1 - joint 0): :func:`labpipe.protocols.liex.heading_pitch` for one pose."""
+    dx, dy, dz = d.tolist()
+    return math.atan2(dy, dx), math.atan2(dz, math.hypot(dx, dy))
+
+
+def _body_frame(psi: float, theta: float) -> NDArray[np.float64]:
+    """:func:`labpipe.protocols.liex.body_frames` for one pose, ``(3, 3)``."""
+    cp, sp, ct, st = math.cos(psi), math.sin(psi), math.cos(theta), math.sin(theta)
+    return np.array([[cp * ct, -sp, -cp * st], [sp * ct, cp, -sp * st], [st, 0.0, ct]])
+
+
 class _CanonicalCodec(_LiexCodec):
     """The ``liex_canonical`` features, one frame at a time (:mod:`labpipe.predict`).
 
@@ -211,8 +223,6 @@ class _CanonicalCodec(_LiexCodec):
         self.anchor = np.zeros(n_ind)
 
     def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
-        from labpipe.protocols.liex import body_frames, heading_pitch
-
         if self.raw.count == 0:
             for _ in range(self.taps - 1):
                 self.raw.push(pose)
@@ -220,10 +230,9 @@ class _CanonicalCodec(_LiexCodec):
         smooth = self.raw.window().mean(axis=0)  # (I, J, 3)
         self.root = smooth[:, 0].copy()
         x = smooth - smooth[:, :1]
-        hp = heading_pitch(x)  # (I, 2)
-        frames = body_frames(hp[:, 0], hp[:, 1])  # (I, 3, 3)
-        body = np.einsum("iab,ika->ikb", frames, x)  # B^T x_k, the frame in its heading frame
-        params = np.stack([pose_params(b, self.chain, "transport") for b in body])  # (I, J, 6)
+        hp = np.array([_heading_pitch(xi[1]) for xi in x])  # (I, 2), as liex.heading_pitch
+        params = np.stack([pose_params(xi @ _body_frame(*h), self.chain, "transport")  # B^T x_k, heading frame
+                           for xi, h in zip(x, hp)])  # (I, J, 6)
         self.lengths.push(params[..., 3])
         self._unwrap(hp[:, 0])
         shape = params[:, 2:, 1:3].reshape(len(x), -1)
@@ -393,20 +402,22 @@ class ModelForecaster:
         """``(H, I, J, D)`` poses at ``horizon_s`` after the newest pose, or ``None`` (module docstring)."""
         if self.feats is None or self.complete.run < self.t_in:
             return None
-        win = self.feats.window()  # (T, I, F)
-        if hasattr(self.codec, "window"):  # window-relative features
-            win = self.codec.window(win)
+        canonical = isinstance(self.codec, _CanonicalCodec)
         with torch.inference_mode():
             if self.cache_terms:
                 terms = np.swapaxes(self.terms.window()[:-1], 0, 1)  # (I, T - 1, 30 H)
-                if isinstance(self.codec, _CanonicalCodec):
+                last = self.feats.last()[0].copy()  # (I, F): the decoder's first input
+                if canonical:
                     # the model sees yaw - newest yaw: terms are affine in the input, so shift them
                     shift = (self.codec.yaw.last()[0] - self.codec.anchor).astype(np.float32)  # (I,)
                     terms = terms - shift[:, None, None] * self._yaw_terms
-                last = torch.from_numpy(np.ascontiguousarray(win[-1]))  # (I, F)
-                pred = self.model.forward_terms(torch.from_numpy(np.ascontiguousarray(terms)), last,
-                                                self.horizon).numpy()
+                    last[:, 0] = 0.0
+                pred = self.model.forward_terms(torch.from_numpy(np.ascontiguousarray(terms)),
+                                                torch.from_numpy(last), self.horizon).numpy()
             else:
+                win = self.feats.window()  # (T, I, F)
+                if canonical:  # window-relative yaw
+                    win = self.codec.window(win)
                 window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(win, 0, 1)))  # (I, T, F)
                 pred = self.model(window, self.horizon).numpy()  # (I, H, F)
         self.last_features = np.swapaxes(pred, 0, 1)  # (H, I, F), the model's own outputs
