@@ -224,6 +224,7 @@ steps = [{{ step = "jumps", max_speed = 2000 }}, {{ step = "interpolate", max_ga
     direct = []
     runs: dict[int, list[tuple[float, float, float]]] = {1: [], 2: []}
     stage_sum = {}
+    in_worker: list[float] = []
     for k in range(repeats):  # alternate, each after a quiet second; keep the fastest of each
         wait_quiet(wait_s)
         t0 = time.perf_counter()
@@ -237,8 +238,12 @@ steps = [{{ step = "jumps", max_speed = 2000 }}, {{ step = "interpolate", max_ga
             runs[w].append((wall, others, idle))
             stage_sum.setdefault(w, sum(d for r in s.results.values() for st, d in r.durations.items()
                                         if r.outcomes[st] == RAN))
+            if w == 1:  # bookkeeping inside the worker: the task's wall time minus its stages' own
+                in_worker.extend(r.wall_s - sum(r.durations.values()) for r in s.results.values())
             shutil.rmtree(out)
-    best = {w: min(r) for w, r in runs.items()}
+    # Fastest run among those other processes hardly disturbed (< 0.5 core-s), else the fastest of all.
+    best = {w: min([x for x in r if x[1] < 0.5] or r) for w, r in runs.items()}
+    clean = {w: any(x[1] < 0.5 for x in r) for w, r in runs.items()}
     t_direct = min(direct)
     t_start = worker_startup()
     over_ms = (best[1][0] - t_direct) / n * 1000
@@ -257,10 +262,13 @@ with other users' jobs. Each run starts after a second in which the CPUs were at
 | the stage functions in a plain loop, this process (fastest of {', '.join(f'{d:.2f}' for d in direct)}) | {t_direct:.2f} | | |
 {rows}
 
-- speed-up 2 workers over 1 (fastest runs): **{best[1][0] / best[2][0]:.2f}x**
+- speed-up 2 workers over 1 (fastest runs {'with others below 0.5 core-s' if all(clean.values()) else '(some disturbed by other jobs)'}): **{best[1][0] / best[2][0]:.2f}x** ({best[1][0]:.2f} s / {best[2][0]:.2f} s)
 - batch machinery per session (fastest 1-worker run minus plain loop, over {n}; includes starting the worker): **{over_ms:.1f} ms**
 - the same without the one-off worker start ({t_start:.2f} s: spawn, imports, a no-op task): **{net_ms:.1f} ms**
 - the same from the batch's own stage timings (1-worker wall minus the stages' summed durations): {inside_ms:.1f} ms
+- bookkeeping inside the worker alone (hashing inputs and outputs, keys, provenance stamp; task wall minus
+  its stages' durations, mean over {len(in_worker)} sessions): **{1000 * sum(in_worker) / max(1, len(in_worker)):.1f} ms**
+  (the three figures above are differences of runs that vary by about a second, i.e. +-20 ms a session)
 """
 
 
@@ -298,7 +306,7 @@ def main() -> None:
     ap.add_argument("--scaling-sessions", type=int, default=48)
     ap.add_argument("--scaling-frames", type=int, default=6000)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=3, help="Scaling runs per worker count (fastest kept).")
+    ap.add_argument("--repeats", type=int, default=5, help="Scaling runs per worker count (fastest kept).")
     ap.add_argument("--wait-quiet", type=float, default=120.0, help="Seconds to wait for a quiet second before each scaling run.")
     ap.add_argument("--wait-idle", type=float, default=0.0, help="Seconds to wait for a load average below 0.5.")
     ap.add_argument("--part", choices=["all", "study", "scaling"], default="all")
