@@ -281,3 +281,18 @@ def test_lift_stage_with_per_session_depth_and_rig(tmp_path: Path) -> None:
     (tmp_path / "b_depth.npy").unlink()
     again = run_batch(load_batch(path), inline=True)
     assert "b_depth.npy" in dict(again.failures)["b"] and again.results["a"].outcomes["lift"] == "skipped"
+
+
+def test_stages_using_torch_keep_to_the_workers_share() -> None:
+    import torch
+
+    from labpipe.batch.stages import limit_torch_threads
+
+    before = torch.get_num_threads()
+    try:
+        limit_torch_threads(1)
+        assert torch.get_num_threads() == 1
+        limit_torch_threads(None)  # Dask: the worker's own setting is left alone
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
