@@ -6,7 +6,8 @@ Writes section ``render`` of ``docs/benchmarks.md``. From the repository root::
     python benchmarks/bench_render.py --frames 150 --rounds 3 --no-write
 
 Both pipelines are the same code (:func:`labpipe.render.render_overlay`):
-decode on a helper thread, draw (or not), encode mp4v, atomic rename. The
+decode and draw (or not) on a helper thread, encode mp4v on the main one,
+atomic rename. The
 overlay draws the observed skeleton, a 10-frame constant-velocity forecast
 (5 fading steps) and a rig's regions (a polygon and a circle) on every
 frame. Rounds alternate baseline and overlay so both see the same machine
@@ -99,11 +100,11 @@ def body(r: dict) -> str:
         "",
         f"Drawing adds **{100 * r['overhead']:.1f} %** to decode + encode, medians ({100 * r['best_overhead']:.1f} % "
         f"between the fastest rounds; target at most 25 %); the overlay runs at **{r['overlay_fps']:.0f} frames/s** "
-        f"end to end (target at least 100). Drawing alone takes {r['draw_ms_per_frame']:.2f} ms per frame, "
+        f"end to end (target at least 100). Drawing alone takes {r['draw_ms_per_frame']:.2f} ms of CPU per frame, "
         f"{100 * r['draw_ms_per_frame'] / (1000 * r['baseline_s'] / r['frames']):.0f} % of the baseline's "
         f"{1000 * r['baseline_s'] / r['frames']:.2f} ms: what it would add if nothing overlapped it (decoding runs "
-        "on a second thread, so part of it hides behind the decoder and the two pipelines differ by less than "
-        "their round-to-round spread). In CPU time (both threads, which other processes on the machine do not "
+        "with decoding on a helper thread while the main thread encodes, the slowest stage, so on two cores it "
+        "hides behind the encoder). In CPU time (both threads, which other processes on the machine do not "
         f"inflate as they do wall time): {r['cpu_baseline_ms']:.2f} ms per frame plain, {r['cpu_overlay_ms']:.2f} ms "
         f"with the overlay, **{100 * (r['cpu_overlay_ms'] / r['cpu_baseline_ms'] - 1):.1f} %** more.",
     ])

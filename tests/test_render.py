@@ -243,3 +243,19 @@ def test_canvas_views_and_regions(tmp_path: Path):
 def test_help_has_an_example(command: str):
     r = CliRunner().invoke(main, [command, "--help"])
     assert r.exit_code == 0 and "Example" in r.output and f"labpipe {command}" in r.output
+
+
+def test_a_failure_while_drawing_leaves_nothing(tmp_path: Path, animal, monkeypatch):
+    from labpipe.render import video as V
+
+    s, path = animal
+
+    def broken(self, frame, k):
+        if k == 7:
+            raise RuntimeError("drawing failed at frame 7")
+        return True, False
+
+    monkeypatch.setattr(V.Overlay, "draw", broken)
+    with pytest.raises(RuntimeError, match="frame 7"):
+        render_overlay(s, tmp_path / "o.mp4", PixelView(SIZE), video=path)
+    assert list(tmp_path.iterdir()) == []

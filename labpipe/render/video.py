@@ -157,7 +157,8 @@ class RenderResult:
     seconds
         Wall time of decode, draw and encode together.
     draw_seconds
-        Wall time spent drawing alone.
+        CPU time spent drawing alone (``time.thread_time`` of the drawing
+        thread, so a busy machine does not inflate it).
     """
 
     path: Path
@@ -241,35 +242,55 @@ def build_overlay(session: Session, project: Projector, prediction: Prediction |
     return Overlay(observed, forecast, rows, outlines, session.timestamps, style)
 
 
-def _decoded(path: Path, depth: int = 8) -> Iterator[NDArray[np.uint8]]:
-    """Frames of a video, decoded on a helper thread (OpenCV releases the GIL while decoding).
+def _read_video(path: Path) -> Iterator[NDArray[np.uint8]]:
+    """Every frame of a video, decoded by OpenCV (BGR)."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                return
+            yield frame
+    finally:
+        cap.release()
 
-    Decoding one frame while the caller draws and encodes the previous one
-    uses the second core; the queue bounds the memory to ``depth`` frames.
+
+def _threaded(items: Iterator[NDArray[np.uint8]], depth: int = 8) -> Iterator[NDArray[np.uint8]]:
+    """``items``, produced on a helper thread; an exception there is raised here.
+
+    The producer (decode and draw) runs while the caller encodes the
+    previous frames: OpenCV releases the GIL in decoding and encoding, so
+    on two cores the drawing hides behind the encoder, the slowest stage.
+    The queue bounds memory to ``depth`` frames.
     """
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
+    done = object()
 
-    def reader() -> None:
-        cap = cv2.VideoCapture(str(path))
+    def produce() -> None:
         try:
-            while not stop.is_set():
-                ok, frame = cap.read()
-                if not ok:
+            for item in items:
+                if stop.is_set():
                     break
-                q.put(frame)
+                q.put(item)
+            q.put(done)
+        except BaseException as exc:  # handed to the consumer, which re-raises it
+            q.put(exc)
         finally:
-            cap.release()
-            q.put(None)
+            close = getattr(items, "close", None)
+            if close is not None:
+                close()
 
-    thread = threading.Thread(target=reader, name="labpipe-decode", daemon=True)
+    thread = threading.Thread(target=produce, name="labpipe-render", daemon=True)
     thread.start()
     try:
-        while (frame := q.get()) is not None:
-            yield frame
+        while (item := q.get()) is not done:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
     finally:
         stop.set()
-        while thread.is_alive():  # unblock a reader waiting on a full queue
+        while thread.is_alive():  # unblock a producer waiting on a full queue
             try:
                 q.get_nowait()
             except queue.Empty:
@@ -346,7 +367,7 @@ def render_overlay(session: Session, output: str | Path, project: Projector, *,
                                         f"{project.size[0]}x{project.size[1]} px: another camera's video?")
         mapping = frame_map(session.timestamps, session.fps, info, offset_s, session_source)
         fps, size = info.fps, info.size
-        source = _decoded(info.path)
+        source = _read_video(info.path)
     else:
         mapping = np.arange(session.n_frames, dtype=np.int64)
         fps, size = session.fps, tuple(int(v) for v in project.size)
@@ -359,22 +380,28 @@ def render_overlay(session: Session, output: str | Path, project: Projector, *,
     counts = {"written": 0, "posed": 0, "forecast": 0, "draw": 0.0}
     start = time.perf_counter()
 
+    def produce() -> Iterator[NDArray[np.uint8]]:
+        """The chosen frames, drawn (runs on the helper thread of :func:`_threaded`)."""
+        for i, frame in enumerate(source):
+            if i < lo:
+                continue
+            if i > hi:
+                break
+            if overlay is not None:
+                t0 = time.thread_time()  # CPU time of this thread: not inflated by other processes
+                posed, fc = overlay.draw(frame, int(mapping[i]))
+                counts["draw"] += time.thread_time() - t0
+                counts["posed"] += posed
+                counts["forecast"] += fc
+            yield frame
+
     def write(tmp: Path) -> None:
         # OpenCV picks the container from the file name: encode to a side file with the real suffix.
         side = tmp.with_name(tmp.name + suffix)
         writer = open_writer(side, fps, size, suffix)
+        frames_in = _threaded(produce())
         try:
-            for i, frame in enumerate(source):
-                if i < lo:
-                    continue
-                if i > hi:
-                    break
-                if overlay is not None:
-                    t0 = time.perf_counter()
-                    posed, fc = overlay.draw(frame, int(mapping[i]))
-                    counts["draw"] += time.perf_counter() - t0
-                    counts["posed"] += posed
-                    counts["forecast"] += fc
+            for frame in frames_in:
                 writer.write(frame)
                 counts["written"] += 1
             writer.release()
@@ -383,11 +410,9 @@ def render_overlay(session: Session, output: str | Path, project: Projector, *,
                                  f"decoded {counts['written']} of the {len(chosen)} frames expected (truncated video?)")
             os.replace(side, tmp)
         finally:
+            frames_in.close()
             writer.release()
             side.unlink(missing_ok=True)
-            close = getattr(source, "close", None)
-            if close is not None:
-                close()
 
     atomic_write(output, write)
     return RenderResult(output, counts["written"], (int(size[0]), int(size[1])), float(fps), counts["posed"],
