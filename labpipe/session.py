@@ -19,6 +19,8 @@ SLEAP scores may exceed 1), NaN where the source gives none.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import datetime as _dt
 import hashlib
 import json
@@ -184,8 +186,30 @@ class Session:
         ).with_step("select_individual", individual=name)
 
 
+# The time written into files (provenance steps, ``created``). Reproducible
+# pipelines (labpipe batch) fix it per task with provenance_time(); a
+# context variable keeps that local to the thread or task that set it.
+_STAMP: contextvars.ContextVar[str | None] = contextvars.ContextVar("labpipe_provenance_time", default=None)
+
+
 def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    stamp = _STAMP.get()
+    return stamp if stamp is not None else _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+@contextlib.contextmanager
+def provenance_time(stamp: str) -> Iterator[None]:
+    """Within the block, files this thread writes record ``stamp`` (ISO 8601) instead of the wall clock.
+
+    Two runs on the same inputs then write the same bytes; the wall-clock
+    time a step really ran belongs in the caller's own log (the batch
+    manifest).
+    """
+    token = _STAMP.set(stamp)
+    try:
+        yield
+    finally:
+        _STAMP.reset(token)
 
 
 def sha256_of(path: str | Path, chunk: int = 1 << 20) -> str:
