@@ -21,6 +21,7 @@ observed pose, against what the mouse really did next.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import platform
 import sys
@@ -80,14 +81,32 @@ def binary_rig(species: str, tmp: Path) -> Path:
     return path
 
 
+def _serve_emulator(port: str, stop) -> None:
+    """The controller in its own process, as a real board would be: it must not share the loop's interpreter."""
+    with ControllerEmulator(port, ack=False):
+        stop.wait()
+
+
 def latency_run(species: str, bundle: Path | None, predictor: str, frames: int, tmp: Path) -> dict[str, float]:
     session = looped_session(species, frames, tmp)
     port = tmp / f"tty_{species}_{predictor}"
     log = tmp / f"log_{species}_{predictor}.h5"
-    with ControllerEmulator(port, ack=False):
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    emulator = ctx.Process(target=_serve_emulator, args=(str(port), stop), daemon=True)
+    emulator.start()
+    try:
+        t0 = time.monotonic()
+        while not port.exists():
+            if time.monotonic() - t0 > 30 or not emulator.is_alive():
+                raise RuntimeError("the controller emulator did not start")
+            time.sleep(0.05)
         opts = LiveOptions(model=bundle, predictor=predictor, replay=session, rate_hz=RATE_HZ, port=str(port),
                            log=log, pose_lead_ms=200.0, pose_joints=POSE_JOINTS[species])
         run_live(binary_rig(species, tmp), opts, echo=lambda s: None)
+    finally:
+        stop.set()
+        emulator.join(5)
     data = read_event_log(log)
     fr = data["frames"]
     lat = serial_latency_ms(fr, data["serial"])
@@ -148,7 +167,7 @@ def main() -> None:
         body = bench_latency(bundles, args.frames)
         text = (f"{machine()}\n\n{args.frames} poses replayed at {RATE_HZ:g} Hz through `labpipe live` to the "
                 "controller emulator on a pseudo-terminal; every frame sends a POSE message (the forecast 200 ms "
-                "ahead) and each rule firing a TRIGGER. Latency: pose received -> serial bytes written, per "
+                "ahead) and each rule firing a TRIGGER; the emulator runs in its own process, as a board would. Latency: pose received -> serial bytes written, per "
                 "message; loop: pose received -> rules done. Overruns: frames still in work when the next was due "
                 "(none is skipped). `python benchmarks/bench_live.py --part latency`.\n\n" + body)
         if not args.no_write:
