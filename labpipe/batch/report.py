@@ -5,20 +5,37 @@ Counts are of *this run*: a stage ``ran`` (and succeeded), was ``skipped``
 session. A session is ``ok`` when it ran without failure, ``skipped`` when
 it had nothing to do, ``failed`` when any of its stages failed (now, or
 before with the same inputs and no ``--retry-failed``).
+
+When the batch evaluates, the report also links ``figures/error_vs_horizon``
+(PNG and SVG): the mean error over sessions against horizon, one line per
+model (and per ``condition`` or ``group`` when the sessions' metadata split
+them), with the range of the sessions shaded. It is drawn from the sessions'
+``evaluate.json`` (nothing is recomputed) and only when what it shows changed:
+``figures/error_vs_horizon.json`` holds the plotted numbers and their key, so
+a rerun with nothing to do neither draws nor imports matplotlib.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labpipe.batch.tasks import BLOCKED, FAILED, RAN, SKIPPED, SessionResult
+from labpipe.batch.tasks import BLOCKED, FAILED, RAN, SKIPPED, SessionResult, one_line
 from labpipe.session import atomic_write
 
 REPORT = "report.md"
+FIGURES = "figures"
+#: Stem of the error-against-horizon figure under FIGURES (``.png``, ``.svg``, and ``.json``: its data and key).
+HORIZON_FIGURE = "error_vs_horizon"
+#: Metadata keys whose values, when they differ between the evaluated sessions, split the figure's lines.
+GROUP_KEYS = ("condition", "group")
+#: Part of the figure's key: bump when the drawing changes, so existing figures are redrawn.
+FIGURE_VERSION = 1
 
 
 @dataclass
@@ -85,6 +102,154 @@ def _evaluation(root: Path, session: str) -> dict[str, Any] | None:
         return None
 
 
+def _evaluations(summary: BatchSummary, root: Path) -> dict[str, dict[str, Any] | None]:
+    """``evaluate.json`` of each session whose evaluate stage is up to date (ran or skipped in this run).
+
+    A session whose evaluate stage failed or was blocked may still hold an
+    older ``evaluate.json``; it is not shown, as it no longer matches the
+    session's inputs.
+    """
+    if "evaluate" not in summary.stages:
+        return {}
+    return {sid: _evaluation(root, sid) if r.outcomes.get("evaluate") in (RAN, SKIPPED) else None
+            for sid, r in summary.results.items()}
+
+
+def _session_models(root: Path) -> dict[str, str]:
+    """Model name of each session, from the manifest (saved just before the report is written)."""
+    from labpipe.batch.manifest import Manifest
+
+    try:
+        sessions = Manifest.load(root).sessions
+    except Exception:  # noqa: BLE001 - the figure then names no model; the report still gets written
+        return {}
+    return {sid: str(d.get("model")) for sid, d in sessions.items() if isinstance(d, dict) and d.get("model")}
+
+
+def horizon_figure_data(evals: dict[str, dict[str, Any] | None], models: dict[str, str],
+                        metadata: dict[str, dict[str, str]]) -> dict[str, Any] | None:
+    """What the error-against-horizon figure shows, from the sessions' evaluations; None when nothing was evaluated.
+
+    Sessions are grouped by model, and by the first of :data:`GROUP_KEYS`
+    whose metadata values differ between them. Per group and horizon:
+    mean, min and max over the sessions with a finite error there, and
+    their count. Sessions in other units than most are left out (listed).
+    """
+    usable = {sid: e for sid, e in evals.items() if e and e.get("horizons_ms") and e.get("error")}
+    if not usable:
+        return None
+    unit_counts = Counter(str(e.get("units", "")) for e in usable.values())
+    unit = min(unit_counts, key=lambda u: (-unit_counts[u], u))
+    left_out = sorted(sid for sid, e in usable.items() if str(e.get("units", "")) != unit)
+    usable = {sid: e for sid, e in usable.items() if str(e.get("units", "")) == unit}
+    group_key = next((k for k in GROUP_KEYS if len({metadata.get(sid, {}).get(k, "") for sid in usable}) > 1), None)
+    members: dict[str, list[str]] = {}
+    for sid in sorted(usable):
+        label = models.get(sid, "?")
+        if group_key:
+            label += f", {group_key}={metadata.get(sid, {}).get(group_key) or '(none)'}"
+        members.setdefault(label, []).append(sid)
+    groups = {}
+    for label in sorted(members):
+        by_ms: dict[float, list[float]] = {}
+        for sid in members[label]:
+            e = usable[sid]
+            for ms, err in zip(e["horizons_ms"], e["error"]):
+                if isinstance(err, (int, float)) and math.isfinite(err):
+                    by_ms.setdefault(float(ms), []).append(float(err))
+        if not by_ms:
+            continue
+        ms = sorted(by_ms)
+        groups[label] = {"sessions": members[label], "horizons_ms": ms,
+                         "mean": [sum(by_ms[m]) / len(by_ms[m]) for m in ms],
+                         "min": [min(by_ms[m]) for m in ms], "max": [max(by_ms[m]) for m in ms],
+                         "n": [len(by_ms[m]) for m in ms]}
+    if not groups:
+        return None
+    metric = next(iter(usable.values())).get("metric", "mean joint position error")
+    return {"metric": metric, "units": unit, "group_key": group_key, "groups": groups, "left_out": left_out}
+
+
+def _figure_key(name: str, data: dict[str, Any]) -> str:
+    from labpipe import __version__
+
+    text = json.dumps({"version": FIGURE_VERSION, "labpipe": __version__, "name": name, "data": data},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _figure_current(folder: Path, key: str) -> bool:
+    """Are the figure's PNG and SVG there, drawn from data with this key?"""
+    try:
+        recorded = json.loads((folder / f"{HORIZON_FIGURE}.json").read_text()).get("key")
+    except (OSError, ValueError, AttributeError):
+        return False
+    return recorded == key and all((folder / f"{HORIZON_FIGURE}.{x}").is_file() for x in ("png", "svg"))
+
+
+def draw_horizon_figure(data: dict[str, Any], stem: Path, title: str = "") -> list[Path]:
+    """Draw :func:`horizon_figure_data`'s result with :func:`labpipe.figures.error_vs_horizon`; write PNG and SVG.
+
+    matplotlib is imported here, so a batch that draws nothing never loads it.
+    """
+    from labpipe.figures import error_vs_horizon, save_figure
+
+    groups = data["groups"]
+    lines = {f"{label} (n={len(g['sessions'])})": dict(zip(g["horizons_ms"], g["mean"])) for label, g in groups.items()}
+    fig = error_vs_horizon(lines, data["units"], title=title)
+    ax = fig.axes[0]
+    # error_vs_horizon draws one line per entry, in order: shade each line's session range in its colour.
+    for line, g in zip(ax.get_lines(), groups.values()):
+        if max(g["n"]) > 1:
+            ax.fill_between(g["horizons_ms"], g["min"], g["max"], color=line.get_color(), alpha=0.15, lw=0)
+    top = max(max(g["max"]) for g in groups.values())
+    ax.set_ylim(0, max(ax.get_ylim()[1], top * 1.05))
+    ax.set_ylabel(f"{data['metric']} ({data['units']})")
+    return save_figure(fig, stem)
+
+
+def _remove_figures(folder: Path) -> None:
+    """Take away this module's figure files (nothing was evaluated now: the report links none)."""
+    for ext in ("png", "svg", "json"):
+        (folder / f"{HORIZON_FIGURE}.{ext}").unlink(missing_ok=True)
+    try:
+        folder.rmdir()  # only if empty: files someone else put there stay
+    except OSError:
+        pass
+
+
+def _figures_section(root: Path, name: str, evals: dict[str, dict[str, Any] | None],
+                     metadata: dict[str, dict[str, str]]) -> list[str]:
+    """Bring ``figures/`` up to date with the evaluations; the report's lines that link it (none when nothing was evaluated)."""
+    folder = root / FIGURES
+    data = horizon_figure_data(evals, _session_models(root), metadata) if any(evals.values()) else None
+    if data is None:
+        _remove_figures(folder)
+        return []
+    key = _figure_key(name, data)
+    out = ["", "## Error against horizon", ""]
+    if not _figure_current(folder, key):
+        try:
+            folder.mkdir(exist_ok=True)
+            draw_horizon_figure(data, folder / HORIZON_FIGURE, title=f"{name}: mean over sessions, shaded: their range")
+            text = json.dumps({"key": key, **data}, indent=1, sort_keys=True) + "\n"
+            atomic_write(folder / f"{HORIZON_FIGURE}.json", lambda tmp: tmp.write_text(text, encoding="utf-8"))
+        except Exception as exc:  # noqa: BLE001 - a figure must not cost the batch its report
+            (folder / f"{HORIZON_FIGURE}.json").unlink(missing_ok=True)  # redraw next time
+            for ext in ("png", "svg"):
+                (folder / f"{HORIZON_FIGURE}.{ext}").unlink(missing_ok=True)
+            return out + [f"Figure not drawn: {_cell(one_line(exc) or type(exc).__name__)}"]
+    png, svg = f"{FIGURES}/{HORIZON_FIGURE}.png", f"{FIGURES}/{HORIZON_FIGURE}.svg"
+    by = "model" + (f" and {data['group_key']}" if data["group_key"] else "")
+    out += [f"![error vs horizon]({png})", "",
+            (f"{data['metric'].capitalize()} ({data['units']}) at each horizon: the mean over the sessions of each "
+             f"{by} (line; n sessions in the legend) and their range (shaded). SVG: [{svg}]({svg}); "
+             f"numbers: [{FIGURES}/{HORIZON_FIGURE}.json]({FIGURES}/{HORIZON_FIGURE}.json).")]
+    if data["left_out"]:
+        out += ["", f"Left out (errors not in {data['units']}): {_cell(', '.join(data['left_out']))}."]
+    return out
+
+
 def write_report(summary: BatchSummary, root: Path, name: str, metadata: dict[str, dict[str, str]]) -> Path:
     """Write ``report.md`` (atomically) in the output folder: summary, stage times, failures, per-session results."""
     c = summary.counts
@@ -106,8 +271,9 @@ def write_report(summary: BatchSummary, root: Path, name: str, metadata: dict[st
     else:
         out.append("None.")
     keys = sorted({k for m in metadata.values() for k in m})
-    evals = {sid: _evaluation(root, sid) for sid in summary.results} if "evaluate" in summary.stages else {}
+    evals = _evaluations(summary, root)
     horizons = next((e["horizons_ms"] for e in evals.values() if e), [])
+    out += _figures_section(root, name, evals, metadata)
     out += ["", "## Sessions", ""]
     head = ["session", "status", *keys, *[f"error {h:g} ms" for h in horizons]]
     out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
