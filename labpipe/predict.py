@@ -43,44 +43,16 @@ How sessions map to model features is the bundle's ``features`` entry:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 
 from labpipe.bundle import Bundle, check_skeleton
 from labpipe.errors import LabpipeError
-from labpipe.session import Session, atomic_write
+from labpipe.prediction import PREDICTION_FORMAT, Prediction, write_prediction  # noqa: F401 (re-exported for callers)
 
-PREDICTION_FORMAT = "labpipe-prediction"
-
-
-@dataclass
-class Prediction:
-    """Future poses for every usable frame of a session.
-
-    Attributes
-    ----------
-    frame_index : (N,)
-        Index (at the model's frame rate) of the last observed frame of each row.
-    horizon_s : (H,)
-        Seconds after that frame of each predicted frame.
-    positions : (N, H, I, J, D)
-        Predicted joint positions, session units (D = 2 for image-plane models).
-    features : (N, H, I, D)
-        The model's raw outputs.
-    fps
-        Frame rate of ``frame_index``.
-    """
-
-    frame_index: np.ndarray
-    horizon_s: np.ndarray
-    positions: np.ndarray
-    features: np.ndarray
-    fps: float
-
+__all__ = ["PREDICTION_FORMAT", "Prediction", "write_prediction", "encode_session", "decode", "predict_session"]
+from labpipe.session import Session
 
 def _resample(session: Session, fps: float, source: str) -> int:
     step = session.fps / fps
@@ -205,21 +177,3 @@ def predict_session(bundle: Bundle, session: Session, horizon_ms: float, source:
         fps=bundle.fps,
     )
 
-
-def write_prediction(pred: Prediction, path: str | Path, bundle_path: str, session_path: str) -> Path:
-    """Write a prediction file atomically (layout in docs/formats.md)."""
-
-    def writer(tmp: Path) -> None:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = PREDICTION_FORMAT
-            f.attrs["schema_version"] = 1
-            f.attrs["fps"] = pred.fps
-            f.attrs["bundle"] = bundle_path
-            f.attrs["session"] = session_path
-            f.create_dataset("frame_index", data=pred.frame_index)
-            f.create_dataset("horizon_s", data=pred.horizon_s)
-            p = f.create_dataset("positions", data=pred.positions, compression="gzip", compression_opts=1)
-            p.attrs["axes"] = "row,horizon,individual,joint,space"
-            f.create_dataset("features", data=pred.features, compression="gzip", compression_opts=1)
-
-    return atomic_write(path, writer)
