@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from labpipe.live.rules import BoxRegion, CircleRegion, PolygonRegion, SphereRegion
+from labpipe.live.regions import BoxRegion, CircleRegion, PolygonRegion, SphereRegion
 
 Array = NDArray[np.float64]
 BGR = tuple[int, int, int]
