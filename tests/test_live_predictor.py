@@ -163,3 +163,16 @@ def test_hmr_cached_frame_terms_give_the_same_forecast(window):
     torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
     with pytest.raises(RuntimeError, match="eval"):
         model.train().frame_terms(x)
+
+
+def test_live_kalman_is_the_offline_scorings_kalman(mouse):
+    from labpipe.live.score import kalman_forecast
+
+    offline, horizon_s = kalman_forecast(mouse.keypoints[:40], 25.0, 0.2)
+    live = KalmanForecaster(fps=25.0, horizon_ms=200)
+    for t in range(40):
+        live.push(mouse.keypoints[t])
+        fc = live.forecast()
+        if fc is not None:
+            np.testing.assert_allclose(fc, offline[t], rtol=1e-9, atol=1e-8)
+    np.testing.assert_allclose(live.horizon_s, horizon_s)

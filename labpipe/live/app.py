@@ -118,12 +118,8 @@ def _forecaster(opts: LiveOptions, bundle: Bundle | None, skeleton: Skeleton, fp
         if bundle is None:
             raise LabpipeError("--predictor model needs --model BUNDLE")
         return ModelForecaster(bundle, skeleton, horizon_ms, n_ind, source=str(opts.model))
-    from labpipe.live import score
-
     if opts.predictor == "kalman":
-        return KalmanForecaster(fps, horizon_ms, window=score.KALMAN_WINDOW,
-                                process_noise=score.KALMAN_PROCESS_NOISE,
-                                measurement_noise=score.KALMAN_MEASUREMENT_NOISE)
+        return KalmanForecaster(fps, horizon_ms)  # the offline scoring's settings
     if opts.predictor == "observed":
         return ObservedForecaster(fps, horizon_ms)
     raise LabpipeError(f"--predictor must be one of {', '.join(PREDICTORS)}, got {opts.predictor!r}")

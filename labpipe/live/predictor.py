@@ -11,7 +11,10 @@ and asks :meth:`forecast` for the poses of the next ``H`` model frames,
     ring buffer of the last ``T_in`` frames; a forecast runs the network
     over that buffer (the HMR encoder reads the whole window at once, so
     the window itself is the model's work, not re-work) and maps the
-    predicted features back to positions.
+    predicted features back to positions. For HMR the encoder's per-frame
+    terms (embedding, input term, first-step recurrent products:
+    :meth:`labpipe.models.hmr.HMR.frame_terms`) are cached per frame too,
+    so a forecast starts at the encoder's first window-wide step.
 :class:`KalmanForecaster`
     the constant-acceleration Kalman filter closed-loop tools use today,
     on joint positions, over the same kind of ring buffer (the filter's
@@ -45,6 +48,7 @@ from numpy.typing import NDArray
 from labpipe.bundle import Bundle, check_skeleton
 from labpipe.errors import LabpipeError
 from labpipe.live.chain import ChainOrder, params_positions, pose_params
+from labpipe.live.score import KALMAN_MEASUREMENT_NOISE, KALMAN_PROCESS_NOISE, KALMAN_WINDOW
 from labpipe.skeleton import Skeleton
 
 __all__ = [
@@ -440,16 +444,18 @@ class KalmanForecaster:
     horizon_ms : float
         Furthest lead time needed.
     window : int
-        Frames the filter runs over (default 50, the models' input window).
+        Frames the filter runs over.
     process_noise, measurement_noise : float
         ``q`` (session units² per frame⁵, white-noise jerk) and ``r``
         (session units², tracking noise variance); see
-        :class:`labpipe.models.baselines.KalmanCA`. The defaults suit mm-scale
-        tracking at 25–100 Hz; rig files can override them.
+        :class:`labpipe.models.baselines.KalmanCA`. The defaults are the
+        offline scoring's (:func:`labpipe.live.score.kalman_forecast`: tuned
+        on a training mouse, mm at 25 fps), so live and offline Kalman
+        triggers are the same predictor.
     """
 
-    def __init__(self, fps: float, horizon_ms: float, window: int = 50,
-                 process_noise: float = 1e-2, measurement_noise: float = 1.0) -> None:
+    def __init__(self, fps: float, horizon_ms: float, window: int = KALMAN_WINDOW,
+                 process_noise: float = KALMAN_PROCESS_NOISE, measurement_noise: float = KALMAN_MEASUREMENT_NOISE) -> None:
         from labpipe.models.baselines import kalman_ca_weights
 
         self.name = "kalman"
