@@ -378,12 +378,17 @@ class ModelForecaster:
         # HMR: per-frame encoder terms cached as frames arrive (HMR.frame_terms)
         self.cache_terms = hasattr(self.model, "frame_terms")
         self.terms: Ring | None = None
-        if self.cache_terms and isinstance(self.codec, _CanonicalCodec):
+        if self.cache_terms:
+            # The terms are affine in the frame (linear layers, no nonlinearity): read the map off the
+            # network once, at 0 and at each unit vector, and apply it per frame as one small product
+            # (microseconds, where the torch call costs ~0.1 ms).
+            d = self.model.input_size
             with torch.inference_mode():
-                unit = torch.zeros(2, 1, self.model.input_size)
-                unit[0, 0, 0] = 1.0
-                t = self.model.frame_terms(unit)[:, 0]
-            self._yaw_terms = (t[0] - t[1]).numpy()  # d terms / d yaw: the linear part along the yaw input
+                basis = torch.cat([torch.zeros(1, d), torch.eye(d)])[:, None]  # (D + 1, 1, D)
+                t = self.model.frame_terms(basis)[:, 0].double().numpy()  # (D + 1, 30 H)
+            self._terms_bias = t[0]
+            self._terms_map = t[1:] - t[0]  # (D, 30 H)
+            self._yaw_terms = self._terms_map[0].astype(np.float32)  # the part along the yaw input (canonical)
 
     def push(self, pose: NDArray[np.float64]) -> None:
         """Add the newest pose ``(I, J, D)``; its features (and the model's per-frame terms) are computed here, once."""
@@ -396,8 +401,7 @@ class ModelForecaster:
             row = f.astype(np.float64)
             if isinstance(self.codec, _CanonicalCodec):
                 row[:, 0] = self.codec.yaw.last()[0] - self.codec.anchor  # window-relative later, by a shift
-            with torch.inference_mode():
-                t = self.model.frame_terms(torch.from_numpy(row.astype(np.float32))[:, None])[:, 0].numpy()
+            t = (self._terms_bias + row @ self._terms_map).astype(np.float32)  # (I, 30 H)
             if self.terms is None:
                 self.terms = Ring(self.t_in, t.shape, np.float32)
             self.terms.push(t)
