@@ -28,7 +28,7 @@ from typing import Any
 import torch
 
 from labpipe import __version__
-from labpipe.errors import InputError, LabpipeError
+from labpipe.errors import InputError, LabpipeError, first_line
 
 BUNDLE_FORMAT = 1
 MANIFEST = "model.json"
@@ -154,7 +154,7 @@ def load_bundle(folder: str | Path) -> Bundle:
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many types for bad files
-        raise InputError(weights, f"cannot load weights safely ({str(exc).splitlines()[0][:200]})") from None
+        raise InputError(weights, f"cannot load weights safely ({first_line(exc, 200)})") from None
     try:
         return Bundle(
             kind=m["kind"],

@@ -38,3 +38,13 @@ class InputError(LabpipeError):
 
 class SkeletonError(InputError):
     """A skeleton definition is invalid (cycle, unknown parent, bad field)."""
+
+
+def first_line(exc: BaseException, limit: int = 160) -> str:
+    """The first line of an exception's message, cut to ``limit`` characters (its type if it has none).
+
+    Library errors (h5py, numpy, tomllib) can run to many lines; a labpipe
+    message keeps one line per problem.
+    """
+    text = str(exc)
+    return text.splitlines()[0][:limit] if text.strip() else type(exc).__name__

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from labpipe import __version__
-from labpipe.errors import InputError, LabpipeError
+from labpipe.errors import InputError, LabpipeError, first_line
 from labpipe.skeleton import Skeleton
 
 SCHEMA_VERSION = 1
@@ -349,11 +349,9 @@ def open_hdf5(path: str | Path) -> h5py.File:
     try:
         return h5py.File(path, "r")
     except OSError as exc:
-        raise InputError(path, f"not a readable HDF5 file (truncated or corrupt?): {_short(exc)}") from None
+        raise InputError(path, f"not a readable HDF5 file (truncated or corrupt?): {first_line(exc)}") from None
 
 
-def _short(exc: Exception) -> str:
-    return str(exc).split("\n")[0][:160]
 
 
 def _read(f: h5py.File, name: str, path: Path) -> NDArray[Any]:
@@ -362,7 +360,7 @@ def _read(f: h5py.File, name: str, path: Path) -> NDArray[Any]:
     try:
         return f[name][()]
     except (OSError, ValueError, TypeError) as exc:
-        raise InputError(path, f"cannot read dataset (truncated file?): {_short(exc)}", f"/{name}") from None
+        raise InputError(path, f"cannot read dataset (truncated file?): {first_line(exc)}", f"/{name}") from None
 
 
 def _read_strs(f: h5py.File, name: str, path: Path) -> Iterator[str]:

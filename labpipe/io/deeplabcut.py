@@ -66,7 +66,7 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
-from labpipe.errors import InputError
+from labpipe.errors import InputError, first_line
 from labpipe.io.common import (
     UNKNOWN_POLICIES,
     ingest_entry,
@@ -425,12 +425,12 @@ def read_h5_table(path: Path, key: str | None = None) -> PoseTable:
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
-        raise InputError(path, f"HDF5 file cannot be opened (truncated or corrupt?): {_short(exc)}") from None
+        raise InputError(path, f"HDF5 file cannot be opened (truncated or corrupt?): {first_line(exc)}") from None
     with f:
         try:
             keys = pandas_groups(f)
         except (OSError, RuntimeError, KeyError) as exc:
-            raise InputError(path, f"HDF5 file cannot be walked (truncated or corrupt?): {_short(exc)}") from None
+            raise InputError(path, f"HDF5 file cannot be walked (truncated or corrupt?): {first_line(exc)}") from None
         if key is not None:
             k = "/" + key.strip("/")
             if k not in keys:
@@ -445,7 +445,7 @@ def read_h5_table(path: Path, key: str | None = None) -> PoseTable:
         try:
             frame = read_frame(f, keys[0], path)
         except (OSError, RuntimeError) as exc:
-            raise InputError(path, f"cannot read (truncated or corrupt?): {_short(exc)}", keys[0]) from None
+            raise InputError(path, f"cannot read (truncated or corrupt?): {first_line(exc)}", keys[0]) from None
     return _table_from_frame(frame, path)
 
 
@@ -716,8 +716,6 @@ def _extra_name(coord: str) -> str:
     return re.sub(r"[^0-9A-Za-z_.-]", "_", coord)
 
 
-def _short(exc: BaseException) -> str:
-    return str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
 
 
 # ================================================================ reader

@@ -60,11 +60,10 @@ import h5py
 import numpy as np
 
 from labpipe import __version__
-from labpipe.errors import InputError
+from labpipe.errors import InputError, first_line
 from labpipe.io.common import reject_options
 from labpipe.io.sleap import (
     _attr_str,
-    _short,
     assemble_session,
     corrupt_hdf5_as_input_error,
     describe_hdf5,
@@ -377,7 +376,7 @@ def _data(g: h5py.Group, name: str, path: Path) -> Any:
     try:
         return g[name][()]
     except (OSError, ValueError, TypeError, KeyError) as exc:
-        raise InputError(path, f"cannot read dataset (truncated file?): {_short(exc)}", f"dataset {g.name}/{name}") from None
+        raise InputError(path, f"cannot read dataset (truncated file?): {first_line(exc)}", f"dataset {g.name}/{name}") from None
 
 
 def _text(g: h5py.Group, name: str, path: Path) -> list[str]:

@@ -60,7 +60,7 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
-from labpipe.errors import InputError
+from labpipe.errors import InputError, first_line
 
 #: Largest attribute pickle accepted (a 1000-column MultiIndex is ~60 kB).
 MAX_PICKLE_BYTES = 16 * 1024 * 1024
@@ -396,7 +396,7 @@ def attr(node: h5py.HLObject, name: str, path: str | Path, default: Any = None) 
             return default
         value = node.attrs[name]
     except (OSError, TypeError, ValueError) as exc:
-        raise InputError(path, f"cannot read attribute: {str(exc).splitlines()[0][:160]}", where) from None
+        raise InputError(path, f"cannot read attribute: {first_line(exc)}", where) from None
     if isinstance(value, h5py.Empty):
         return ""
     if looks_pickled(value):
@@ -501,7 +501,7 @@ def _dataset(g: h5py.Group, name: str, path: str | Path) -> NDArray[Any]:
     try:
         return obj[()]
     except (OSError, ValueError, TypeError) as exc:
-        raise InputError(path, f"cannot read dataset (truncated file?): {str(exc).splitlines()[0][:160]}", where) from None
+        raise InputError(path, f"cannot read dataset (truncated file?): {first_line(exc)}", where) from None
 
 
 def _decode_labels(arr: NDArray[Any], encoding: str) -> list[Any]:
@@ -659,7 +659,7 @@ def _read_table(g: h5py.Group, key: str, path: str | Path) -> PandasFrame:
     try:
         index = dset.fields("index")[()]
     except (OSError, ValueError, TypeError) as exc:
-        raise InputError(path, f"cannot read dataset (truncated file?): {str(exc).splitlines()[0][:160]}", where) from None
+        raise InputError(path, f"cannot read dataset (truncated file?): {first_line(exc)}", where) from None
     if index.dtype.kind == "S":
         index = np.array(_decode_labels(index, attr(g, "encoding", path, "UTF-8") or "UTF-8"), dtype=object)
         index_kind = index_kind or "string"
@@ -675,7 +675,7 @@ def _read_table(g: h5py.Group, key: str, path: str | Path) -> PandasFrame:
         try:
             block = dset.fields(name)[()]
         except (OSError, ValueError, TypeError) as exc:
-            raise InputError(path, f"cannot read field {name!r} (truncated file?): {str(exc).splitlines()[0][:160]}",
+            raise InputError(path, f"cannot read field {name!r} (truncated file?): {first_line(exc)}",
                              where) from None
         block = block.reshape(len(index), -1)
         items = attr(dset, f"{name}_kind", path)

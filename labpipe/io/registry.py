@@ -16,7 +16,7 @@ from typing import Any, Callable, Protocol
 
 import h5py
 
-from labpipe.errors import InputError
+from labpipe.errors import InputError, first_line
 from labpipe.io.labpipe_h5 import HDF5_MAGIC
 from labpipe.io.text import read_head
 from labpipe.session import Session
@@ -113,7 +113,7 @@ def _hdf5_problem(path: Path) -> str:
         with h5py.File(path, "r") as f:
             what = describe_hdf5(f)
     except OSError as exc:
-        return f"HDF5 file cannot be opened (truncated or corrupt?): {str(exc).splitlines()[0][:160]}"
+        return f"HDF5 file cannot be opened (truncated or corrupt?): {first_line(exc)}"
     return f"{what}, in no layout labpipe reads poses from"
 
 

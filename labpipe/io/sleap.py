@@ -85,7 +85,7 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
-from labpipe.errors import InputError
+from labpipe.errors import InputError, first_line
 from labpipe.io.common import (
     UNKNOWN_POLICIES,
     ingest_entry,
@@ -95,7 +95,7 @@ from labpipe.io.common import (
     skeleton_from_names,
 )
 from labpipe.io.labpipe_h5 import HDF5_MAGIC
-from labpipe.session import FORMAT_NAME, Session
+from labpipe.session import FORMAT_NAME, Session, open_hdf5
 from labpipe.skeleton import Skeleton
 
 FORMAT = "sleap"
@@ -262,7 +262,7 @@ def read(
         the instance).
     """
     path = Path(path)
-    with _open(path) as f, corrupt_hdf5_as_input_error(path):
+    with open_hdf5(path) as f, corrupt_hdf5_as_input_error(path):
         if _is_slp(f):
             return _read_slp(f, path, skeleton, fps, units, individual, unknown, options)
         if _is_analysis(f):
@@ -274,7 +274,7 @@ def read(
 def read_slp(path: Path, **kwargs: Any) -> Session:
     """Read a ``.slp`` file; refuses anything else (see :func:`read`)."""
     path = Path(path)
-    with _open(path) as f:
+    with open_hdf5(path) as f:
         if not _is_slp(f):
             raise InputError(path, f"not a SLEAP .slp file (no metadata/frames/instances): it looks like {describe_hdf5(f)}")
     return read(path, **kwargs)
@@ -283,7 +283,7 @@ def read_slp(path: Path, **kwargs: Any) -> Session:
 def read_analysis(path: Path, **kwargs: Any) -> Session:
     """Read a SLEAP analysis HDF5 export; refuses anything else (see :func:`read`)."""
     path = Path(path)
-    with _open(path) as f:
+    with open_hdf5(path) as f:
         if not _is_analysis(f):
             raise InputError(path, f"not a SLEAP analysis HDF5 (no tracks/track_occupancy/node_names): it looks like {describe_hdf5(f)}")
     return read(path, **kwargs)
@@ -300,16 +300,7 @@ def corrupt_hdf5_as_input_error(path: Path) -> Iterator[None]:
     try:
         yield
     except (KeyError, RuntimeError, OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"HDF5 content is damaged or unreadable ({type(exc).__name__}: {_short(exc)})") from None
-
-
-def _open(path: Path) -> h5py.File:
-    if not path.exists():
-        raise InputError(path, "file does not exist")
-    try:
-        return h5py.File(path, "r")
-    except OSError as exc:
-        raise InputError(path, f"not a readable HDF5 file (truncated or corrupt?): {_short(exc)}") from None
+        raise InputError(path, f"HDF5 content is damaged or unreadable ({type(exc).__name__}: {first_line(exc)})") from None
 
 
 # --------------------------------------------------------- analysis HDF5
@@ -827,7 +818,7 @@ def _dataset(f: h5py.File, name: str, path: Path) -> NDArray[Any]:
     try:
         return obj[()]
     except (OSError, ValueError, TypeError, KeyError) as exc:
-        raise InputError(path, f"cannot read dataset (truncated file?): {_short(exc)}", f"dataset /{name}") from None
+        raise InputError(path, f"cannot read dataset (truncated file?): {first_line(exc)}", f"dataset /{name}") from None
 
 
 def _table(f: h5py.File, name: str, path: Path, fields: tuple[str, ...]) -> NDArray[Any]:
@@ -859,5 +850,3 @@ def _scalar_str(f: h5py.File, name: str) -> str:
         return ""
 
 
-def _short(exc: BaseException) -> str:
-    return str(exc).split("\n")[0][:160]
