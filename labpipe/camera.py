@@ -75,6 +75,46 @@ _NEWTON_STEPS = 30
 _NEWTON_TOL = 1e-12   # in normalised coordinates: about 1e-9 px
 
 
+def _coefficients(coeffs: ArrayLike) -> tuple[Array, ...]:
+    k = np.asarray(coeffs, dtype=np.float64)
+    return tuple(k[..., i] for i in range(5))
+
+
+def distort_normalised(x: ArrayLike, y: ArrayLike, coeffs: ArrayLike) -> tuple[Array, Array]:
+    """OpenCV's 5-coefficient lens model on ideal normalised coordinates.
+
+    Parameters
+    ----------
+    x, y
+        Normalised image coordinates (``X / Z``, ``Y / Z`` in the camera frame).
+    coeffs : (5,) or (..., 5)
+        ``(k1, k2, p1, p2, k3)``, broadcast against ``x`` and ``y`` (one row
+        per observation lets a bundle adjustment evaluate many cameras at once).
+
+    Returns
+    -------
+    The distorted ``(x_d, y_d)``.
+    """
+    k1, k2, p1, p2, k3 = _coefficients(coeffs)
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return xd, yd
+
+
+def distortion_jacobian(x: ArrayLike, y: ArrayLike, coeffs: ArrayLike) -> tuple[Array, Array, Array]:
+    """The Jacobian of :func:`distort_normalised`: ``d(x_d, y_d) / d(x, y) = [[a, b], [b, d]]`` (symmetric)."""
+    k1, k2, p1, p2, k3 = _coefficients(coeffs)
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    g = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+    a = radial + 2.0 * g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+    b = 2.0 * g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+    d = radial + 2.0 * g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+    return a, b, d
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """One calibrated camera (see the module docstring for every convention).
@@ -159,12 +199,7 @@ class Camera:
         return self._distort(xy[..., 0], xy[..., 1])
 
     def _distort(self, x: Array, y: Array) -> Array:
-        k1, k2, p1, p2, k3 = self.distortion
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return np.stack([xd, yd], axis=-1)
+        return np.stack(distort_normalised(x, y, self.distortion), axis=-1)
 
     def _to_pixels(self, xy: Array) -> Array:
         k = self.matrix
@@ -233,16 +268,7 @@ class Camera:
 
     def _jacobian(self, x: Array, y: Array) -> tuple[Array, Array, Array, Array, Array]:
         """The distorted ``(x_d, y_d)`` and the symmetric Jacobian ``[[a, b], [b, d]]``."""
-        k1, k2, p1, p2, k3 = self.distortion
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        g = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)          # d radial / d r2
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        a = radial + 2.0 * g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
-        b = 2.0 * g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
-        d = radial + 2.0 * g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
-        return xd, yd, a, b, d
+        return distort_normalised(x, y, self.distortion) + distortion_jacobian(x, y, self.distortion)
 
     def _invert(self, target: Array) -> Array:
         k1, k2, p1, p2, k3 = self.distortion

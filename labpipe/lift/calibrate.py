@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from labpipe.camera import Camera, identical_poses, save_cameras
+from labpipe.camera import Camera, distort_normalised, distortion_jacobian, identical_poses, save_cameras
 from labpipe.tomlfile import load_toml
 from labpipe.errors import InputError, LabpipeError
 from labpipe.lie import so3_exp, so3_log
@@ -963,20 +963,14 @@ def _bundle_adjust(
         z = Xc[:, 2]
         z = np.where(np.abs(z) > 1e-9, z, 1e-9)
         x_, y_ = Xc[:, 0] / z, Xc[:, 1] / z
-        k1, k2, p1, p2, k3 = D[cam_i].T
-        r2 = x_ * x_ + y_ * y_
-        rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x_ * rad + 2 * p1 * x_ * y_ + p2 * (r2 + 2 * x_ * x_)
-        yd = y_ * rad + p1 * (r2 + 2 * y_ * y_) + 2 * p2 * x_ * y_
+        xd, yd = distort_normalised(x_, y_, D[cam_i])
         f = f4[cam_i]
         res = np.stack([f[:, 0] * xd + f[:, 2] - xy[:, 0], f[:, 1] * yd + f[:, 3] - xy[:, 1]], -1).ravel()
         if not jac:
             return res, None
         # d pixel / d Xc  (m, 2, 3)
-        g = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))
-        ja = rad + x_ * x_ * g + 2 * p1 * y_ + 6 * p2 * x_
-        jb = x_ * y_ * g + 2 * p1 * x_ + 2 * p2 * y_
-        jc = rad + y_ * y_ * g + 6 * p1 * y_ + 2 * p2 * x_
+        ja, jb, jc = distortion_jacobian(x_, y_, D[cam_i])
+        r2 = x_ * x_ + y_ * y_
         Jd = np.stack([np.stack([ja, jb], -1), np.stack([jb, jc], -1)], -2) * f[:, :2, None]  # (m, 2, 2)
         iz = 1.0 / z
         Jn = np.zeros((m, 2, 3))

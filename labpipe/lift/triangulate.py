@@ -59,6 +59,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from labpipe import __version__
+from labpipe.camera import distort_normalised, distortion_jacobian
 from labpipe.errors import InputError
 from labpipe.lie import so3_exp
 from labpipe.session import Session, _now
@@ -681,11 +682,7 @@ def _refine_track(
         Xc = np.einsum("mij,mj->mi", Rm, Xo) + tr[cc]
         z = np.where(Xc[:, 2] > 1e-6, Xc[:, 2], 1e-6)
         xn, yn = Xc[:, 0] / z, Xc[:, 1] / z
-        k1, k2, p1, p2, k3 = D[cc].T
-        r2 = xn * xn + yn * yn
-        rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = xn * rad + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-        yd = yn * rad + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+        xd, yd = distort_normalised(xn, yn, D[cc])
         f = Kf[cc]
         r_o = np.stack([f[:, 0] * xd + f[:, 2] - oxy[:, 0], f[:, 1] * yd + f[:, 3] - oxy[:, 1]], -1)
         r_a = ws * sum(s * P[a] for s, a in zip(stencil, a_idx)) if n_a else np.zeros((0, 3))
@@ -695,10 +692,7 @@ def _refine_track(
         res = np.concatenate([r_o.ravel(), r_a.ravel(), r_b])
         if not jac:
             return res, None
-        g = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))
-        ja = rad + xn * xn * g + 2 * p1 * yn + 6 * p2 * xn
-        jb = xn * yn * g + 2 * p1 * xn + 2 * p2 * yn
-        jc = rad + yn * yn * g + 6 * p1 * yn + 2 * p2 * xn
+        ja, jb, jc = distortion_jacobian(xn, yn, D[cc])
         iz = 1.0 / z
         # d pixel / d Xc = diag(f) [[ja, jb], [jb, jc]] [[1/z, 0, -x/z], [0, 1/z, -y/z]]
         Jn = np.zeros((n_o, 2, 3))
