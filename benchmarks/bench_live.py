@@ -153,22 +153,23 @@ def bench_triggers(bundles: list[Path]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--part", choices=["latency", "triggers", "all"], default="all")
-    ap.add_argument("--mouse", type=Path, action="append", help="mouse bundle(s); the first is timed")
-    ap.add_argument("--fish", type=Path, help="fish bundle")
+    ap.add_argument("--mouse", type=Path, action="append",
+                    help="mouse bundle(s); the first is timed (default: the Table 2 mouse and the travel-aware one)")
+    ap.add_argument("--fish", type=Path, default=REPO / "runs" / "fish_hmr_canonical", help="fish bundle")
     ap.add_argument("--frames", type=int, default=10_000)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "benchmarks.md")
     args = ap.parse_args()
     if not TEST_FILES["mouse"].exists():
         sys.exit(f"real data not found under {SHARED}")
-    mice = args.mouse or [REPO / "runs" / "mouse_hmr_transport"]
+    mice = args.mouse or [REPO / "runs" / "mouse_hmr_canonical_small_ema", REPO / "runs" / "mouse_sessions_hmr"]
     if args.part in ("latency", "all"):
         bundles = {"mouse": mice[0]} | ({"fish": args.fish} if args.fish else {})
         body = bench_latency(bundles, args.frames)
         text = (f"{machine()}\n\n{args.frames} poses replayed at {RATE_HZ:g} Hz through `labpipe live` to the "
                 "controller emulator on a pseudo-terminal; every frame sends a POSE message (the forecast 200 ms "
-                "ahead) and each rule firing a TRIGGER; the emulator runs in its own process, as a board would. Latency: pose received -> serial bytes written, per "
-                "message; loop: pose received -> rules done. Overruns: frames still in work when the next was due "
+                "ahead) and each rule firing a TRIGGER; the emulator runs in its own process, as a board would. "
+                "Latency: pose received -> serial bytes written, per message; loop: pose received -> rules done. Overruns: frames still in work when the next was due "
                 "(none is skipped). `python benchmarks/bench_live.py --part latency`.\n\n" + body)
         if not args.no_write:
             write_section(args.out, "live-latency", "Closed loop: latency", text)

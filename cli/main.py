@@ -585,7 +585,8 @@ def predict_cmd(bundle_dir: Path, session_file: Path, output: Path, horizon_ms: 
       labpipe predict runs/mouse_hmr mouse_S2.h5 -o mouse_S2_pred.h5 --horizon-ms 400
     """
     from labpipe.bundle import load_bundle
-    from labpipe.predict import predict_session, write_prediction
+    from labpipe.predict import predict_session
+    from labpipe.prediction import write_prediction
     from labpipe.session import read_session
     from labpipe.train import pick_device
 

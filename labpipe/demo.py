@@ -54,11 +54,11 @@ def run_demo(out_dir: Path) -> Iterator[str]:
 def _forecast_video_report(session, session_path: Path, sessions: list[Path], out_dir: Path) -> Iterator[str]:
     """The mouse's baseline forecast, its overlay video and the HTML report of every demo session."""
     from labpipe.render import baseline_prediction, fit_ortho, render_overlay
-    from labpipe.render.predictions import write_prediction_file
+    from labpipe.prediction import write_prediction
     from labpipe.report import collect_inputs, write_report
 
     pred = baseline_prediction(session, "constant_velocity", HORIZON_FRAMES)
-    pred_path = write_prediction_file(pred, out_dir / f"{session_path.stem}_constant_velocity.h5",
+    pred_path = write_prediction(pred, out_dir / f"{session_path.stem}_constant_velocity.h5",
                                  "constant_velocity", str(session_path))
     view = fit_ortho(session.keypoints[:VIDEO_FRAMES], "top", VIDEO_SIZE)
     video = render_overlay(session, out_dir / f"{session_path.stem}_overlay.mp4", view, prediction=pred,

@@ -49,9 +49,9 @@ import torch
 
 from labpipe.bundle import Bundle, check_skeleton
 from labpipe.errors import LabpipeError
-from labpipe.prediction import PREDICTION_FORMAT, Prediction, write_prediction  # noqa: F401 (re-exported for callers)
+from labpipe.prediction import Prediction
 
-__all__ = ["PREDICTION_FORMAT", "Prediction", "write_prediction", "encode_session", "decode", "predict_session"]
+__all__ = ["Prediction", "encode_session", "decode", "predict_session"]
 from labpipe.session import Session
 
 def _resample(session: Session, fps: float, source: str) -> int:

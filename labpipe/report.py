@@ -47,7 +47,7 @@ import numpy as np
 
 from labpipe import __version__
 from labpipe.errors import InputError, LabpipeError
-from labpipe.render.predictions import PREDICTION_FORMAT, Prediction
+from labpipe.prediction import PREDICTION_FORMAT, Prediction
 from labpipe.session import FORMAT_NAME as SESSION_FORMAT
 from labpipe.session import Session, atomic_write
 
@@ -668,7 +668,7 @@ def _method_name(pred_path: Path) -> str:
 
 def build_report(inputs: ReportInputs) -> str:
     """The report's HTML text (module docstring)."""
-    from labpipe.render.predictions import read_prediction
+    from labpipe.prediction import read_prediction
     from labpipe.session import read_session
 
     pairs = _pair_predictions(inputs)

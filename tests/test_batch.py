@@ -19,7 +19,7 @@ from click.testing import CliRunner
 
 from batch_helpers import tree_hashes, write_batch
 from labpipe.batch import load_batch, run_batch
-from labpipe.batch.clock import stamped
+from labpipe.session import provenance_time as stamped
 from labpipe.batch.manifest import JOURNAL, SNAPSHOT, Manifest, StageRecord
 from labpipe.cli.main import main
 from labpipe.errors import InputError

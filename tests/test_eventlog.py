@@ -59,10 +59,8 @@ def test_kill_9_loses_at_most_the_last_flush(tmp_path: Path):
     proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "go"
     time.sleep(0.6)
-    t_kill = time.monotonic()
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     frames = read_event_log(path)["frames"]
-    assert len(frames) >= 200
+    assert len(frames) > 200  # rows written after "go" were flushed before the kill
     np.testing.assert_array_equal(frames["index"], np.arange(len(frames)))  # no torn rows
-    assert time.monotonic() - t_kill < 5

@@ -13,7 +13,7 @@ from labpipe.camera import Camera
 from labpipe.cli.main import main
 from labpipe.errors import InputError, LabpipeError
 from labpipe.live.rules import CircleRegion
-from labpipe.predict import Prediction, write_prediction
+from labpipe.prediction import Prediction, write_prediction
 from labpipe.render import (CameraView, PixelView, Style, VideoInfo, baseline_prediction, fit_ortho,
                             frame_map, prediction_errors, probe_video, read_prediction, render_overlay)
 from labpipe.render.draw import ghost_steps

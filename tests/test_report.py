@@ -18,7 +18,7 @@ from labpipe.errors import InputError
 from labpipe.fit import fit_session
 from labpipe.io import read
 from labpipe.render import baseline_prediction
-from labpipe.render.predictions import PREDICTION_FORMAT, read_prediction, write_prediction_file
+from labpipe.prediction import write_prediction
 from labpipe.report import collect_inputs, paper_numbers, parse_markdown_tables, write_report
 from labpipe.session import write_session
 
@@ -73,7 +73,7 @@ def demo_like(tmp_path_factory):
     s = fit_session(clean_session(raw, [{"step": "jumps", "max_speed": 2000.0}, {"step": "median", "window": 3}]))
     write_session(s, d / "mouse.h5")
     pred = baseline_prediction(s, "constant_velocity", 25)
-    write_prediction_file(pred, d / "mouse_cv.h5", "constant_velocity", str(d / "mouse.h5"))
+    write_prediction(pred, d / "mouse_cv.h5", "constant_velocity", str(d / "mouse.h5"))
     bundle = d / "mouse_hmr_canonical"
     bundle.mkdir()
     real = REPO / "runs" / "mouse_hmr_canonical" / "model.json"
@@ -111,17 +111,6 @@ def test_paper_numbers_come_from_benchmarks_md():
     assert paper_numbers(tables, "fish", "reference")[1000.0] == pytest.approx(0.11)
     assert paper_numbers(tables, "greeting", "euler")[80.0] == pytest.approx(0.52)
     assert paper_numbers(tables, "mouse", "mpjpe") is None
-
-
-def test_prediction_format_matches_labpipe_predict(tmp_path: Path):
-    from labpipe.predict import PREDICTION_FORMAT as THEIRS, Prediction, write_prediction
-
-    assert PREDICTION_FORMAT == THEIRS
-    p = Prediction(np.arange(3), np.array([0.04, 0.08]), np.zeros((3, 2, 1, 5, 3)), np.zeros((3, 2, 1, 4)), 25.0)
-    a = read_prediction(write_prediction(p, tmp_path / "a.h5", "b", "s"))
-    b = read_prediction(write_prediction_file(p, tmp_path / "b.h5", "b", "s"))
-    for field in ("frame_index", "horizon_s", "positions", "features"):
-        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
 
 
 def test_cli_report_and_clean_errors(demo_like: Path, tmp_path: Path):

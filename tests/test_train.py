@@ -11,7 +11,8 @@ import torch
 from labpipe.bundle import load_bundle
 from labpipe.experiment import load_experiment
 from labpipe.io import read
-from labpipe.predict import predict_session, write_prediction
+from labpipe.predict import predict_session
+from labpipe.prediction import write_prediction
 from labpipe.runner import run_experiment
 
 FRAMES = {"S1": 400, "S2": 1200, "S3": 300, "S4": 300}

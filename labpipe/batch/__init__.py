@@ -11,7 +11,6 @@ Modules: :mod:`~labpipe.batch.spec` (the ``[batch]`` table, discovery),
 :mod:`~labpipe.batch.tasks` (one session's walk through its stages),
 :mod:`~labpipe.batch.manifest` (records, journal and snapshot),
 :mod:`~labpipe.batch.executors` (inline, processes, Dask),
-:mod:`~labpipe.batch.clock` (reproducible provenance times),
 :mod:`~labpipe.batch.report` (summary and ``report.md``),
 :mod:`~labpipe.batch.run` (the whole run).
 """

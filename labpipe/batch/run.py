@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from labpipe.batch.executors import available_cores, make_executor, threads_per_worker
+from labpipe.batch.executors import available_cores, make_executor
 from labpipe.batch.manifest import Manifest
 from labpipe.batch.report import BatchSummary, write_report
 from labpipe.batch.spec import BatchSpec, provenance_stamp

@@ -383,7 +383,7 @@ def _from_table(table: Path, models: dict[str, ModelSpec], default_model: str | 
 
 
 def provenance_stamp(spec: BatchSpec, session: SessionSpec) -> str:
-    """The time written into a session's files (see :mod:`labpipe.batch.clock`).
+    """The time written into a session's files (set with :func:`labpipe.session.provenance_time`).
 
     ``provenance_time = "inputs"`` (the default): the modification time of
     the session's newest input file, UTC to the second, so a rerun on the

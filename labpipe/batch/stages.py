@@ -11,7 +11,7 @@ stage before it. Outputs of session ``ID`` live in ``sessions/ID/``::
     evaluate.json                          forecast error at chosen horizons
 
 Every writer here is atomic (:func:`labpipe.session.write_session`,
-:func:`~labpipe.predict.write_prediction`,
+:func:`~labpipe.prediction.write_prediction`,
 :func:`~labpipe.session.atomic_write`), so an interrupted stage leaves its
 previous output or none, never a partial file under the final name.
 """
@@ -115,7 +115,8 @@ def _fit(src: Path, out: Path, frames: str) -> None:
 
 def _predict(src: FileRef, bundle_dir: FileRef, out: Path, p: dict[str, Any], threads: int | None) -> None:
     from labpipe.bundle import load_bundle
-    from labpipe.predict import predict_session, write_prediction
+    from labpipe.predict import predict_session
+    from labpipe.prediction import write_prediction
     from labpipe.session import read_session
 
     limit_torch_threads(threads)
@@ -148,7 +149,7 @@ def evaluate_prediction(prediction: Path, session_file: Path, horizons_ms: list[
     """
     import numpy as np
 
-    from labpipe.predict import PREDICTION_FORMAT
+    from labpipe.prediction import PREDICTION_FORMAT
     from labpipe.session import open_hdf5, read_session
 
     with open_hdf5(prediction) as f:

@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from labpipe import __version__
-from labpipe.batch.clock import stamped
 from labpipe.batch.manifest import FileRecord, StageRecord, stage_key
 from labpipe.batch.stages import FileRef, StagePlan, ref, session_plans, train_plan
+from labpipe.session import provenance_time
 from labpipe.errors import InputError, LabpipeError
 
 RAN, SKIPPED, FAILED, BLOCKED = "ran", "skipped", "failed", "blocked"
@@ -217,7 +217,7 @@ def run_session_task(task: SessionTask | ModelTask, dry: bool = False) -> Sessio
             f.path.parent.mkdir(parents=True, exist_ok=True)
         s0 = time.perf_counter()
         try:
-            with stamped(task.stamp):
+            with provenance_time(task.stamp):
                 plan.run()
             outputs = {role: _file_record(f, None) for role, f in plan.outputs.items()}
         except Exception as exc:  # noqa: BLE001 - any failure of a stage is that session's alone

@@ -18,7 +18,8 @@ Modules
 
 from labpipe.render.draw import Style
 from labpipe.render.files import RenderRequest, render_files
-from labpipe.render.predictions import baseline_prediction, prediction_errors, read_prediction
+from labpipe.prediction import read_prediction
+from labpipe.render.predictions import baseline_prediction, prediction_errors
 from labpipe.render.video import RenderResult, VideoInfo, frame_map, probe_video, render_overlay
 from labpipe.render.views import CameraView, OrthoView, PixelView, fit_ortho
 

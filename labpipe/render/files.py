@@ -22,7 +22,7 @@ import numpy as np
 
 from labpipe.errors import InputError, LabpipeError
 from labpipe.render.draw import Style
-from labpipe.render.predictions import read_prediction
+from labpipe.prediction import read_prediction
 from labpipe.render.video import RenderResult, probe_video, render_overlay
 from labpipe.render.views import CameraView, PixelView, Projector, fit_ortho
 from labpipe.session import Session, read_session

@@ -23,13 +23,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from labpipe.errors import InputError, LabpipeError
-from labpipe.prediction import PREDICTION_FORMAT, Prediction, read_prediction, write_prediction  # noqa: F401 (re-exported)
+from labpipe.prediction import Prediction
 from labpipe.session import Session
 
 Array = NDArray[np.float64]
-
-write_prediction_file = write_prediction  # the name render's callers know
-
 
 def frame_step(session: Session, pred: Prediction, source: str = "<prediction>") -> int:
     """How many session frames one prediction frame spans (an integer, usually 1)."""

@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from labpipe.errors import InputError, LabpipeError
-from labpipe.render.predictions import Prediction
+from labpipe.prediction import Prediction
 from labpipe.render.draw import PoseGeometry, Style, draw_forecast, draw_geometry, draw_label, draw_outlines, \
     ghost_steps, pose_geometry, region_outlines
 from labpipe.render.predictions import check_matches, placed_positions, rows_by_frame
