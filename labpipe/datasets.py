@@ -30,7 +30,8 @@ trains and is evaluated through one harness with one set of metrics:
     turned back into the reference's vector for its metric.
 ``features = "canonical"`` (``liex``): heading-canonical features
     (:func:`labpipe.protocols.liex.canonical_features`): the first bone's
-    yaw, unwrapped and relative to the window's last observed frame, its
+    yaw, unwrapped and relative to the last frame the encoder reads (the
+    one before the newest; :data:`labpipe.protocols.liex.CANONICAL_REFERENCE`), its
     pitch, and the body's transport rotations in its own heading frame.
     Training sequences keep the absolute unwrapped yaw; every window cut
     from them is made relative by ``ForecastData.window_transform``. The
@@ -264,8 +265,9 @@ def _liex(exp: Experiment) -> ForecastData:
         windows = P.transport_features(positions).astype(np.float32)
     elif kind == "canonical":
         train_seqs = [P.canonical_features(p, reference=None) for p in train_pos]  # absolute unwrapped yaw
-        windows = P.canonical_features(positions, reference=t_in - 1).astype(np.float32)
-        ref_heading = P.heading_pitch(positions[:, t_in - 1])[:, 0]  # (N,) yaw of the last observed frame
+        ref = t_in + P.CANONICAL_REFERENCE  # the window frame the yaw is relative to
+        windows = P.canonical_features(positions, reference=ref).astype(np.float32)
+        ref_heading = P.heading_pitch(positions[:, ref])[:, 0]  # (N,) that frame's yaw
     else:
         train_seqs = [p.reshape(len(p), -1) for p in train_pos]
         windows = positions.reshape(len(positions), positions.shape[1], -1).astype(np.float32)
@@ -311,7 +313,8 @@ def _liex(exp: Experiment) -> ForecastData:
         validation=val,
         test={species: windows},
         evaluate=evaluate,
-        features={"kind": f"liex_{kind}", "species": species},
+        features={"kind": f"liex_{kind}", "species": species}
+        | ({"yaw_reference": P.CANONICAL_REFERENCE} if kind == "canonical" else {}),
         skeleton_toml=skeleton.to_toml(),
         loss_weights=weights,
         **extra,
@@ -319,9 +322,16 @@ def _liex(exp: Experiment) -> ForecastData:
 
 
 def _relative_yaw(windows: np.ndarray, t_in: int) -> np.ndarray:
-    """Canonical windows cut from sequences with the absolute yaw: make the yaw relative to frame ``t_in - 1``."""
+    """Canonical windows cut from sequences with the absolute yaw: make the yaw relative to the reference frame.
+
+    The reference is window frame ``t_in + CANONICAL_REFERENCE`` (the last
+    frame the encoder reads; :data:`labpipe.protocols.liex.CANONICAL_REFERENCE`).
+    """
+    from labpipe.protocols.liex import CANONICAL_REFERENCE
+
+    ref = t_in + CANONICAL_REFERENCE
     out = np.array(windows, copy=True)
-    out[..., 0] -= out[..., t_in - 1 : t_in, 0]
+    out[..., 0] -= out[..., ref : ref + 1, 0]
     return out
 
 

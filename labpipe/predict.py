@@ -24,8 +24,10 @@ How sessions map to model features is the bundle's ``features`` entry:
     and the body's transport rotations in its heading frame. The one
     window-relative step: unwrap the yaw along time (each step the shorter
     way round; a live loop keeps the previous frame's unwrapped yaw and adds
-    the wrapped difference) and subtract the window's last observed yaw
-    from the window's yaw column, i.e. ``window[:, 0] -= window[-1, 0]``
+    the wrapped difference) and subtract the yaw of the window's reference
+    frame (``features["yaw_reference"]``, counted from the window's end:
+    -2, the last frame the encoder reads, :data:`labpipe.protocols.liex.CANONICAL_REFERENCE`;
+    -1 in bundles older than that), i.e. ``window[:, 0] -= window[ref, 0]``
     (microseconds for 50 frames). Decoding adds that yaw back
     (:func:`~labpipe.protocols.liex.canonical_to_positions`) and places
     the poses at the last observed root, as ``liex_lie``.
@@ -135,7 +137,8 @@ def decode(bundle: Bundle, feats: np.ndarray, ctx: dict, last: np.ndarray, sessi
     pos = ctx["positions"]  # (T', I, J, 3) preprocessed
     lengths = estimate_bone_lengths(pos, session.skeleton.parents, time_axis=0)  # (I, J)
     if kind == "liex_canonical":
-        heading = ctx["yaw"][last][:, None, :]  # (N, 1, I): the last observed frame's unwrapped yaw
+        ref = P.canonical_reference(bundle.features) + 1  # offset of the reference frame from the newest
+        heading = ctx["yaw"][last + ref][:, None, :]  # (N, 1, I): the reference frame's unwrapped yaw
         body = P.canonical_to_positions(feats.astype(np.float64), lengths[None, None], heading)
     else:
         to_positions = P.features_to_positions if kind == "liex_lie" else P.transport_to_positions
@@ -161,7 +164,10 @@ def predict_session(bundle: Bundle, session: Session, horizon_ms: float, source:
     windows = np.ascontiguousarray(np.moveaxis(view, -1, 2)).reshape(-1, t_in, d)
     if bundle.features.get("kind") == "liex_canonical":  # window-relative yaw (module docstring)
         yaw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(ctx["yaw"], t_in, axis=0), -1, 2)  # (N, I, t_in)
-        windows[..., 0] = (yaw - yaw[..., -1:]).reshape(-1, t_in)
+        from labpipe.protocols.liex import canonical_reference
+
+        ref = t_in + canonical_reference(bundle.features)
+        windows[..., 0] = (yaw - yaw[..., ref : ref + 1]).reshape(-1, t_in)
     out = []
     with torch.no_grad():
         for lo in range(0, len(windows), batch):

@@ -10,7 +10,7 @@ The loop (``train``):
   model space, with gradient clipping actually applied;
 * protocols whose features are window-relative (``ForecastData.window_transform``,
   the Lie-X ``canonical`` features) make every drawn window relative to its
-  last observed frame; ``augment_mirror = true`` mirrors a random half of
+  reference frame (the last one the encoder reads); ``augment_mirror = true`` mirrors a random half of
   each batch left-right (``ForecastData.mirror_signs``); ``augment_speed =
   [low, high]`` plays each training window at a random speed
   (:func:`sample_windows_rescaled`);

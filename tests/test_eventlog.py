@@ -19,7 +19,7 @@ from labpipe.live.eventlog import EventLog, read_event_log, serial_latency_ms, s
 def test_tables_and_summary(tmp_path: Path):
     with EventLog(tmp_path / "log.h5", {"source": "replay", "predictor": "hmr", "rules": {"1": "enter"}}) as log:
         for i in range(5):
-            log.frame(i, 1000 * i, 1000 * i + 10, 1000 * i + 20, i > 1, i == 3, int(i == 4))
+            log.frame(i, 1000 * i, 1000 * i + 10, 1000 * i + 20, 1000 * i + 30, i > 1, i == 3, int(i == 4))
             log.serial(i, "pose", "sent", 1000 * i + 15, 1000 * i + 500_000, i, "")
         log.firing(4, 4020, 1, 200.0, 2, "pulse", 10, 4)
         log.problem(5, "udp", "skipped message: not JSON", 0)
@@ -46,7 +46,7 @@ from labpipe.live.eventlog import EventLog
 log = EventLog(sys.argv[1], flush_s=0.1)
 i = 0
 while True:
-    log.frame(i, i, i, i, True, False, 0)
+    log.frame(i, i, i, i, i, True, False, 0)
     i += 1
     if i == 200:
         print("go", flush=True)

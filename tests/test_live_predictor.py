@@ -17,12 +17,19 @@ from labpipe.predict import encode_session
 from labpipe.skeleton import load_skeleton
 
 
-def tiny_bundle(kind: str, species: str = "mouse", t_in: int = 12) -> Bundle:
+def tiny_bundle(kind: str, species: str = "mouse", t_in: int = 12, yaw_reference: int | None = None,
+                model_kind: str = "hmr") -> Bundle:
+    """A small untrained bundle; output weights scaled up so that forecasts differ from the last pose.
+
+    ``yaw_reference`` None leaves it out of ``features`` (a bundle written before
+    it existed: canonical yaw relative to frame -1).
+    """
     skel = load_skeleton(f"liex-{species}")
     per = 3 if kind == "liex_lie" else 2
     torch.manual_seed(0)
-    model = build_model("hmr", input_size=per * (skel.n_joints - 1), hidden_size=8)
-    return Bundle(kind="hmr", model_config=model.config, features={"kind": kind, "species": species},
+    model = build_model(model_kind, input_size=per * (skel.n_joints - 1), hidden_size=8)
+    features = {"kind": kind, "species": species} | ({} if yaw_reference is None else {"yaw_reference": yaw_reference})
+    return Bundle(kind=model_kind, model_config=model.config, features=features,
                   skeleton_toml=skel.to_toml(), experiment={"windows": {"input": t_in}}, fps=25.0,
                   state_dict=model.state_dict())
 
@@ -46,15 +53,19 @@ def test_ring_window_is_last_rows_in_order():
     assert r.full and r.count == 7
 
 
-@pytest.mark.parametrize("kind", ["liex_transport", "liex_lie", "liex_canonical"])
+@pytest.mark.parametrize("kind,ref", [("liex_transport", None), ("liex_lie", None), ("liex_canonical", None),
+                                      ("liex_canonical", -2)])
 @pytest.mark.parametrize("species", ["mouse", "fish"])
-def test_streaming_features_and_forecasts_equal_offline(kind, species, mouse, fish):
+@pytest.mark.parametrize("prepare", [False, True])
+def test_streaming_features_and_forecasts_equal_offline(kind, ref, species, prepare, mouse, fish):
+    """Frame by frame, with or without the encoder run ahead (prepare), as the network on the offline window."""
     session = mouse if species == "mouse" else fish
-    bundle = tiny_bundle(kind, species)
+    bundle = tiny_bundle(kind, species, yaw_reference=ref)
     feats, ctx = encode_session(bundle, session, "s")  # (T, I, F), the offline path
     if kind == "liex_canonical":
         feats[..., 0] = ctx["yaw"]
     live = ModelForecaster(bundle, session.skeleton, horizon_ms=200)
+    assert live.can_prepare == (kind != "liex_canonical" or ref == -2)
     model = bundle.build()
     for t in range(150):
         live.push(session.keypoints[t])
@@ -68,19 +79,24 @@ def test_streaming_features_and_forecasts_equal_offline(kind, species, mouse, fi
             continue
         win = feats[t - 11 : t + 1].copy()
         if kind == "liex_canonical":
-            win[..., 0] -= win[-1:, :, 0]
+            k = -1 if ref is None else ref
+            win[..., 0] -= win[k, :, 0]
         with torch.no_grad():
-            ref = model(torch.from_numpy(np.ascontiguousarray(win.swapaxes(0, 1)).astype(np.float32)), 5).numpy()
-        np.testing.assert_allclose(live.last_features, ref.swapaxes(0, 1), atol=1e-4)
+            want = model(torch.from_numpy(np.ascontiguousarray(win.swapaxes(0, 1)).astype(np.float32)), 5).numpy()
+        np.testing.assert_allclose(live.last_features, want.swapaxes(0, 1), atol=1e-4)
         assert fc.shape == (5, 1, session.n_joints, 3) and np.isfinite(fc).all()
+        if prepare:
+            live.prepare()
+            assert (live._prepared is not None) == live.can_prepare
 
 
-@pytest.mark.parametrize("kind", ["liex_transport", "liex_lie", "liex_canonical"])
-def test_streaming_positions_equal_offline_decode(kind, fish):
+@pytest.mark.parametrize("kind,ref", [("liex_transport", None), ("liex_lie", None), ("liex_canonical", None),
+                                      ("liex_canonical", -2)])
+def test_streaming_positions_equal_offline_decode(kind, ref, fish):
     """Positions too, once both use the same bone lengths (live: the window's median)."""
     from labpipe.predict import decode
 
-    bundle = tiny_bundle(kind, "fish")
+    bundle = tiny_bundle(kind, "fish", yaw_reference=ref)
     feats, ctx = encode_session(bundle, fish, "s")
     live = ModelForecaster(bundle, fish.skeleton, horizon_ms=200)
     for t in range(60):
@@ -176,3 +192,61 @@ def test_live_kalman_is_the_offline_scorings_kalman(mouse):
         if fc is not None:
             np.testing.assert_allclose(fc, offline[t], rtol=1e-9, atol=1e-8)
     np.testing.assert_allclose(live.horizon_s, horizon_s)
+
+
+@pytest.mark.parametrize("ref", [None, -2])
+def test_live_forecast_equals_predict_session(ref, fish):
+    """The live model output is the offline prediction's for the same window (canonical, both references).
+
+    (Positions differ by the bone lengths: live, the window's median; offline, the session's.)
+    """
+    from labpipe.predict import predict_session
+
+    bundle = tiny_bundle("liex_canonical", "fish", yaw_reference=ref)
+    pred = predict_session(bundle, fish, 200.0, "s")
+    live = ModelForecaster(bundle, fish.skeleton, horizon_ms=200)
+    for t in range(40):
+        live.push(fish.keypoints[t])
+        live.prepare()
+    assert live.forecast() is not None  # window frames 28..39: offline row 39 - 11
+    np.testing.assert_allclose(live.last_features, pred.features[28], atol=1e-4)
+
+
+def test_prepared_encoder_is_used_once_and_only_for_the_next_pose(mouse, monkeypatch):
+    live = ModelForecaster(tiny_bundle("liex_canonical", "mouse", yaw_reference=-2), mouse.skeleton, horizon_ms=200)
+    calls = []
+    real = live._encode
+    monkeypatch.setattr(live, "_encode", lambda *a: calls.append(1) or real(*a))
+    for t in range(12):
+        live.push(mouse.keypoints[t])
+    live.forecast()
+    assert len(calls) == 1  # nothing prepared: the encoder runs in forecast
+    live.prepare()
+    live.push(mouse.keypoints[12])
+    live.forecast()
+    assert len(calls) == 2  # prepared ahead, not run again
+    live.prepare()
+    live.push(mouse.keypoints[13])
+    live.push(mouse.keypoints[14])  # two poses since prepare: the prepared state is stale
+    fresh = ModelForecaster(tiny_bundle("liex_canonical", "mouse", yaw_reference=-2), mouse.skeleton, horizon_ms=200)
+    for t in range(15):
+        fresh.push(mouse.keypoints[t])
+    np.testing.assert_allclose(live.forecast(), fresh.forecast(), atol=1e-9)
+    assert len(calls) == 4
+
+
+@pytest.mark.parametrize("cfg", [{}, {"decoder_layers": 1}, {"decoder_layers": 3, "hidden_size": 20}])
+def test_numpy_decoder_equals_torch_decoder(cfg):
+    from labpipe.models.hmr_numpy import HMRDecoderNumpy
+
+    torch.manual_seed(3)
+    model = build_model("hmr", input_size=7, **({"hidden_size": 16} | cfg)).eval()
+    for p in model.parameters():
+        torch.nn.init.normal_(p, 0.0, 0.3)  # larger than the initial weights: every term matters
+    x = torch.randn(3, 20, 7)
+    with torch.no_grad():
+        states = model.encode(x[:, :-1])
+        want = model._decode(*states, x[:, -1], 9).numpy()
+    got = HMRDecoderNumpy(model)(*(s.numpy() for s in states), x[:, -1].numpy(), 9)
+    assert got.dtype == np.float32 and got.shape == (3, 9, 7)
+    np.testing.assert_allclose(got, want, atol=2e-5, rtol=1e-5)

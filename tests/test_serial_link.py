@@ -115,6 +115,18 @@ def test_messages_arrive_in_order_with_their_payloads(emu, port_path, log, rng):
     assert all(t_rx[e.seq] > e.t_enqueued_ns for e in sent)
 
 
+def test_wait_sent_returns_once_everything_queued_is_written(emu, port_path, log):
+    with make_link(port_path, log) as link:
+        assert link.wait_sent(0.0)  # nothing queued
+        for i in range(20):
+            link.send_trigger(1, 0, "pulse", 5, frame=i)
+        assert link.wait_sent(WAIT)
+        assert len(log.of("trigger", "sent")) == 20  # written (and reported) before wait_sent returned
+    with make_link(port_path, log, dry_run=True) as link:
+        link.send_trigger(1, 0, "pulse", 5)
+        assert link.wait_sent(WAIT) and log.of("trigger", "dry-run")
+
+
 def test_pulses_drive_the_emulated_ttl(emu, port_path, log):
     with make_link(port_path, log) as link:
         link.send_trigger(1, 2, "pulse", 150)  # long enough to be still on when we look

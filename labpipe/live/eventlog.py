@@ -9,9 +9,10 @@ are latencies and absolute values only order events::
                       source, predictor, fps, rules (JSON: rule_id -> name)
     /frames           one row per pose: index, t_recv_ns (pose received),
                       t_forecast_ns (forecast ready), t_done_ns (rules
-                      evaluated, messages queued), forecast (1 if there was
-                      one), overrun (1 if still busy when the next frame was
-                      due), n_firings
+                      evaluated, messages queued), t_ready_ns (messages
+                      written and the work ahead for the next frame done;
+                      schema 2), forecast (1 if there was one), overrun (1
+                      if still busy when the next frame was due), n_firings
     /firings          one row per rule firing: index, t_ns, rule_id,
                       lead_ms, channel, action, pulse_ms, seq (serial
                       sequence number, -1 if not sent)
@@ -47,11 +48,11 @@ from labpipe.errors import InputError
 __all__ = ["EventLog", "read_event_log", "summarize_event_log", "serial_latency_ms", "is_event_log", "EVENTLOG_FORMAT"]
 
 EVENTLOG_FORMAT = "labpipe-eventlog"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: frames gained t_ready_ns
 
 _DTYPES: dict[str, np.dtype] = {
     "frames": np.dtype([("index", "<i8"), ("t_recv_ns", "<i8"), ("t_forecast_ns", "<i8"), ("t_done_ns", "<i8"),
-                        ("forecast", "u1"), ("overrun", "u1"), ("n_firings", "u1")]),
+                        ("t_ready_ns", "<i8"), ("forecast", "u1"), ("overrun", "u1"), ("n_firings", "u1")]),
     "firings": np.dtype([("index", "<i8"), ("t_ns", "<i8"), ("rule_id", "u1"), ("lead_ms", "<f4"),
                          ("channel", "u1"), ("action", "S5"), ("pulse_ms", "<u2"), ("seq", "<i4")]),
     "serial": np.dtype([("seq", "<i4"), ("kind", "S10"), ("status", "S14"), ("t_enqueued_ns", "<i8"),
@@ -104,9 +105,10 @@ class EventLog:
         self._thread.start()
 
     # -- called from the loop and the serial threads: list appends only
-    def frame(self, index: int, t_recv_ns: int, t_forecast_ns: int, t_done_ns: int, forecast: bool,
+    def frame(self, index: int, t_recv_ns: int, t_forecast_ns: int, t_done_ns: int, t_ready_ns: int, forecast: bool,
               overrun: bool, n_firings: int) -> None:
-        self._rows["frames"].append((index, t_recv_ns, t_forecast_ns, t_done_ns, forecast, overrun, min(n_firings, 255)))
+        self._rows["frames"].append((index, t_recv_ns, t_forecast_ns, t_done_ns, t_ready_ns, forecast, overrun,
+                                     min(n_firings, 255)))
 
     def firing(self, index: int, t_ns: int, rule_id: int, lead_ms: float, channel: int, action: str,
                pulse_ms: int, seq: int) -> None:

@@ -7,6 +7,8 @@ Per received pose (:class:`labpipe.live.sources.Frame`)::
     firings  = rules.step(frame, t, pose, forecast, horizon_s)
     link.send_trigger(...) per firing        queued: never blocks
     link.send_pose(...)                      optional: the pose at the lead
+    link.wait_sent(...)                      the writer writes them now
+    forecaster.prepare()                     work ahead for the next frame
     log.frame(...)                           list append: never blocks
 
 The serial writer runs in its own thread (:mod:`labpipe.live.serial_link`)
@@ -15,8 +17,16 @@ received -> serial bytes written, is that stamp minus the frame's receive
 stamp (both ``perf_counter_ns``), and :func:`labpipe.live.eventlog.serial_latency_ms`
 computes it from the log.
 
-Frames are never skipped. If a frame's work is not finished when the next
-frame is due (paced replay) the frame is marked as an *overrun* and the
+Work ahead. Once a frame's messages are written (the loop waits for the
+writer thread, at most a quarter of a frame period or 2.5 ms), the
+forecaster may do now what the next forecast needs and the next pose does
+not change (HMR's encoder: :meth:`labpipe.live.predictor.ModelForecaster.prepare`),
+so that the next pose meets only the decoder. That time is off the
+latency path but not free: it counts towards the overrun check below.
+
+Frames are never skipped. If a frame's work, including the work ahead, is
+not finished when the next frame is due (paced replay) the frame is marked
+as an *overrun* and the
 next one simply starts late; overruns are counted and logged. Frames that a
 tracker never sent (a jump in its frame counter) are fed to the forecaster
 as missing poses, so its window stays aligned in time, and logged as input
@@ -49,6 +59,8 @@ class _Link(Protocol):
     def send_trigger(self, **kwargs: Any) -> int: ...
 
     def send_pose(self, positions: NDArray[np.float64], frame: int = -1) -> int: ...
+
+    def wait_sent(self, timeout_s: float) -> bool: ...
 
 
 @dataclass
@@ -144,12 +156,18 @@ def run_loop(
                                         pulse_ms=fi.pulse_ms, lead_ms=fi.lead_ms, frame=fr.index)
             log.firing(fr.index, time.perf_counter_ns(), fi.rule_id, fi.lead_ms, fi.channel, fi.action,
                        fi.pulse_ms, seq)
+        sent = bool(firings)
         if link is not None and pose_lead_s is not None and forecast is not None:
             pose = pose_at_lead(forecast, horizon_s, pose_lead_s)[0]
             link.send_pose(pose if pose_joints is None else pose[pose_joints], frame=fr.index)
+            sent = True
         t_done = time.perf_counter_ns()
-        overrun = bool(period_ns) and t_done > fr.due_ns + period_ns
-        log.frame(fr.index, fr.t_recv_ns, t_forecast, t_done, forecast is not None, overrun, len(firings))
+        if link is not None and sent:
+            link.wait_sent(min(period_ns / 4e9, 0.0025) if period_ns else 0.0025)
+        forecaster.prepare()
+        t_ready = time.perf_counter_ns()
+        overrun = bool(period_ns) and t_ready > fr.due_ns + period_ns
+        log.frame(fr.index, fr.t_recv_ns, t_forecast, t_done, t_ready, forecast is not None, overrun, len(firings))
         stats.frames += 1
         stats.forecasts += forecast is not None
         stats.firings += len(firings)

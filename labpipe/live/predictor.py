@@ -128,6 +128,9 @@ class LiveForecaster(Protocol):
 
     def forecast(self) -> NDArray[np.float64] | None: ...
 
+    def prepare(self) -> None:
+        """Work for the next forecast that can be done before the next pose arrives (may do nothing)."""
+
     def reset(self) -> None: ...
 
 
@@ -215,12 +218,16 @@ class _CanonicalCodec(_LiexCodec):
     unwrapped as it arrives (the previous unwrapped yaw plus the wrapped
     step, which is what ``np.unwrap`` does over a sequence) and kept in
     float64 beside the float32 features; a forecast makes it relative to the
-    newest frame (one subtraction over the window), and decoding adds the
-    newest yaw back.
+    window's reference frame (``ref`` from the window's end: -2 in current
+    bundles, :data:`labpipe.protocols.liex.CANONICAL_REFERENCE`; one
+    subtraction over the window), and decoding adds that frame's yaw back.
     """
 
-    def __init__(self, species: str, n_ind: int, n_joints: int, t_in: int) -> None:
+    def __init__(self, species: str, n_ind: int, n_joints: int, t_in: int, ref: int = -1) -> None:
         super().__init__("liex_transport", species, n_ind, n_joints, t_in)
+        if ref not in (-1, -2):
+            raise LabpipeError(f"this labpipe reads canonical features relative to window frame -1 or -2, not {ref}")
+        self.ref = ref
         self.yaw = Ring(t_in, (n_ind,))
         self._last_wrapped: NDArray[np.float64] | None = None
         self._last_unwrapped = np.zeros(n_ind)
@@ -254,11 +261,15 @@ class _CanonicalCodec(_LiexCodec):
         self._last_wrapped = psi
         self.yaw.push(self._last_unwrapped)
 
+    def ref_yaw(self) -> NDArray[np.float64]:
+        """``(I,)`` unwrapped yaw of the current window's reference frame."""
+        return self.yaw.last(-self.ref)[0]
+
     def window(self, feats: NDArray[np.float32]) -> NDArray[np.float32]:
-        """The network input: the window with its yaw made relative to the newest frame."""
+        """The network input: the window with its yaw made relative to the reference frame."""
         out = feats.copy()
         yaw = self.yaw.window()  # (T, I) float64
-        out[:, :, 0] = yaw - yaw[-1:]
+        out[:, :, 0] = yaw - self.ref_yaw()
         return out
 
     def decode(self, feats: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -270,7 +281,7 @@ class _CanonicalCodec(_LiexCodec):
         params[:, :, 2:, 1:3] = feats[..., 2:].reshape(h, i, -1, 2)
         params[:, :, 1:, 3] = lengths[None, :, 1:]
         body = params_positions(params, self.chain)  # (H, I, J, 3), first bone on +x
-        frames = body_frames(feats[..., 0] + self._last_unwrapped[None], feats[..., 1])  # (H, I, 3, 3)
+        frames = body_frames(feats[..., 0] + self.ref_yaw()[None], feats[..., 1])  # (H, I, 3, 3)
         return np.einsum("hiab,hikb->hika", frames, body) + self.root[None, :, None, :]
 
     def reset(self) -> None:
@@ -325,7 +336,10 @@ class _SessionLieCodec:
 def _codec(bundle: Bundle, skeleton: Skeleton, n_ind: int, t_in: int, source: str):
     kind = bundle.features.get("kind")
     if kind == "liex_canonical":
-        return _CanonicalCodec(bundle.features["species"], n_ind, skeleton.n_joints, t_in)
+        from labpipe.protocols.liex import canonical_reference
+
+        return _CanonicalCodec(bundle.features["species"], n_ind, skeleton.n_joints, t_in,
+                               canonical_reference(bundle.features))
     if kind in ("liex_lie", "liex_transport"):
         return _LiexCodec(kind, bundle.features["species"], n_ind, skeleton.n_joints, t_in)
     if kind == "session_lie":
@@ -375,10 +389,18 @@ class ModelForecaster:
         self.feats: Ring | None = None
         self.last_features: NDArray[np.float32] | None = None
         self.complete = _CompleteCounter()
-        # HMR: per-frame encoder terms cached as frames arrive (HMR.frame_terms)
+        self.canonical = isinstance(self.codec, _CanonicalCodec)
+        # HMR: per-frame encoder terms cached as frames arrive (HMR.frame_terms), the encoder run ahead
+        # (prepare) and the decoder in NumPy (labpipe.models.hmr_numpy)
         self.cache_terms = hasattr(self.model, "frame_terms")
         self.terms: Ring | None = None
+        self._prepared: tuple[int, tuple[NDArray[np.float32], ...]] | None = None  # (feats.count, encoder states)
+        # the encoder's input must not depend on the newest frame (canonical features: yaw reference -2)
+        self.can_prepare = self.cache_terms and (not self.canonical or self.codec.ref == -2)
         if self.cache_terms:
+            from labpipe.models.hmr_numpy import HMRDecoderNumpy
+
+            self.decoder = HMRDecoderNumpy(self.model)
             # The terms are affine in the frame (linear layers, no nonlinearity): read the map off the
             # network once, at 0 and at each unit vector, and apply it per frame as one small product
             # (microseconds, where the torch call costs ~0.1 ms).
@@ -399,34 +421,63 @@ class ModelForecaster:
         self.feats.push(f)
         if self.cache_terms:
             row = f.astype(np.float64)
-            if isinstance(self.codec, _CanonicalCodec):
+            if self.canonical:
                 row[:, 0] = self.codec.yaw.last()[0] - self.codec.anchor  # window-relative later, by a shift
             t = (self._terms_bias + row @ self._terms_map).astype(np.float32)  # (I, 30 H)
             if self.terms is None:
                 self.terms = Ring(self.t_in, t.shape, np.float32)
             self.terms.push(t)
 
+    def _encode(self, terms: NDArray[np.float32], ref_yaw: NDArray[np.float64] | None) -> tuple[NDArray[np.float32], ...]:
+        """HMR's encoder over a window of cached terms ``(K, I, 30 H)``; ``ref_yaw`` (canonical) is the reference frame's yaw."""
+        terms = np.swapaxes(terms, 0, 1)  # (I, K, 30 H)
+        if ref_yaw is not None:
+            # the model sees yaw - reference yaw: terms are affine in the input, so shift them
+            shift = (ref_yaw - self.codec.anchor).astype(np.float32)  # (I,)
+            terms = terms - shift[:, None, None] * self._yaw_terms
+        with torch.inference_mode():
+            states = self.model.encode_terms(torch.from_numpy(np.ascontiguousarray(terms)))
+        return tuple(s.numpy() for s in states)
+
+    def prepare(self) -> None:
+        """Run the encoder for the *next* frame's forecast now, while the loop waits for that frame.
+
+        HMR's encoder reads frames ``0 .. T_in - 2`` of the window; the
+        newest frame only starts the decoder. So once frame ``t`` is in, the
+        encoder input of frame ``t + 1``'s window is known in full (for
+        canonical features, whose yaw is relative to the window's frame -2,
+        including its yaw), and :meth:`forecast` after the next
+        :meth:`push` then runs only the decoder. Does nothing for other
+        models, for canonical bundles relative to frame -1 (older bundles),
+        or while the frames are incomplete; a prepared state is used only
+        if exactly one pose was pushed since.
+        """
+        self._prepared = None
+        if not self.can_prepare or self.feats is None or self.complete.run < self.t_in - 1:
+            return
+        ref = self.codec.yaw.last()[0] if self.canonical else None  # the next window's frame -2: this one
+        self._prepared = (self.feats.count, self._encode(self.terms.last(self.t_in - 1), ref))
+
     def forecast(self) -> NDArray[np.float64] | None:
         """``(H, I, J, D)`` poses at ``horizon_s`` after the newest pose, or ``None`` (module docstring)."""
         if self.feats is None or self.complete.run < self.t_in:
             return None
-        canonical = isinstance(self.codec, _CanonicalCodec)
-        with torch.inference_mode():
-            if self.cache_terms:
-                terms = np.swapaxes(self.terms.window()[:-1], 0, 1)  # (I, T - 1, 30 H)
-                last = self.feats.last()[0].copy()  # (I, F): the decoder's first input
-                if canonical:
-                    # the model sees yaw - newest yaw: terms are affine in the input, so shift them
-                    shift = (self.codec.yaw.last()[0] - self.codec.anchor).astype(np.float32)  # (I,)
-                    terms = terms - shift[:, None, None] * self._yaw_terms
-                    last[:, 0] = 0.0
-                pred = self.model.forward_terms(torch.from_numpy(np.ascontiguousarray(terms)),
-                                                torch.from_numpy(last), self.horizon).numpy()
+        if self.cache_terms:
+            ref = self.codec.ref_yaw() if self.canonical else None
+            if self._prepared is not None and self._prepared[0] == self.feats.count - 1:
+                states = self._prepared[1]
             else:
-                win = self.feats.window()  # (T, I, F)
-                if canonical:  # window-relative yaw
-                    win = self.codec.window(win)
-                window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(win, 0, 1)))  # (I, T, F)
+                states = self._encode(self.terms.window()[:-1], ref)
+            last = self.feats.last()[0].copy()  # (I, F): the decoder's first input
+            if self.canonical:
+                last[:, 0] = self.codec.yaw.last()[0] - ref
+            pred = self.decoder(*states, last, self.horizon)
+        else:
+            win = self.feats.window()  # (T, I, F)
+            if self.canonical:  # window-relative yaw
+                win = self.codec.window(win)
+            window = torch.from_numpy(np.ascontiguousarray(np.swapaxes(win, 0, 1)))  # (I, T, F)
+            with torch.inference_mode():
                 pred = self.model(window, self.horizon).numpy()  # (I, H, F)
         self.last_features = np.swapaxes(pred, 0, 1)  # (H, I, F), the model's own outputs
         return self.codec.decode(self.last_features.astype(np.float64))
@@ -435,6 +486,7 @@ class ModelForecaster:
         self.codec.reset()
         self.feats = None
         self.terms = None
+        self._prepared = None
         self.complete = _CompleteCounter()
 
 
@@ -486,6 +538,9 @@ class KalmanForecaster:
         win = self.positions.window()  # (T, I, J, D)
         return (self.weights @ win.reshape(self.t_in, -1)).reshape((self.horizon,) + win.shape[1:])  # (H, I, J, D)
 
+    def prepare(self) -> None:
+        """Nothing to prepare: a forecast is one small product."""
+
     def reset(self) -> None:
         self.positions = None
         self.complete = _CompleteCounter()
@@ -508,6 +563,9 @@ class ObservedForecaster:
         if self._last is None or not np.isfinite(self._last).all():
             return None
         return np.broadcast_to(self._last, (self.horizon,) + self._last.shape)
+
+    def prepare(self) -> None:
+        """Nothing to prepare."""
 
     def reset(self) -> None:
         self._last = None

@@ -247,6 +247,9 @@ class SerialLink:
         self.write_timeout_s = write_timeout_s
 
         self._queue: queue.Queue[object] = queue.Queue(maxsize=queue_size)
+        # messages queued and not yet handled by the writer (wait_sent)
+        self._unsent = 0
+        self._unsent_cv = threading.Condition()
         self._seq = itertools.count()  # next() is atomic under the GIL: send_* may race
         self._state: Literal["new", "open", "closed"] = "new"
         self._closing = threading.Event()
@@ -397,10 +400,31 @@ class SerialLink:
         if self._state != "open":
             raise LabpipeError(f"serial port {self.port}: link is {self._state}, not open")
 
+    def wait_sent(self, timeout_s: float) -> bool:
+        """Wait until every message queued so far has been written (or failed); False if ``timeout_s`` ran out.
+
+        The live loop calls this after a frame's messages and before work
+        it may do ahead for the next frame (:meth:`labpipe.live.predictor.ModelForecaster.prepare`):
+        waiting releases the interpreter lock, so the writer thread writes
+        at once instead of queuing behind that work for up to Python's
+        thread switch interval (5 ms).
+        """
+        with self._unsent_cv:
+            return self._unsent_cv.wait_for(lambda: self._unsent <= 0, timeout_s)
+
+    def _handled(self) -> None:
+        with self._unsent_cv:
+            self._unsent -= 1
+            if self._unsent <= 0:
+                self._unsent_cv.notify_all()
+
     def _enqueue(self, item: tuple[int, str, bytes, int, int]) -> None:
+        with self._unsent_cv:
+            self._unsent += 1  # before the put: the writer may handle it before put_nowait returns
         try:
             self._queue.put_nowait(item)
         except queue.Full:
+            self._handled()
             seq, kind, _, t, frame = item
             # Reported by the writer, so that on_event never runs here.
             self._drops.append(LinkEvent(seq, kind, "dropped", t, 0, frame,  # type: ignore[arg-type]
@@ -535,6 +559,7 @@ class SerialLink:
                 break
             if item is not None and item is not _WAKE:
                 self._send(item)  # type: ignore[arg-type]
+                self._handled()
             self._emit_drops()
             self._check_port()
             self._heartbeat_if_due()
@@ -643,6 +668,7 @@ class SerialLink:
                 self._send(item)  # type: ignore[arg-type]
             else:
                 self._emit(LinkEvent(seq, kind, "failed", t_enq, 0, frame, "link closed before it was written"))
+            self._handled()
         self._emit_drops()
         # Give ACKs in flight a chance (bounded), then let the reader report the rest.
         ack_deadline = time.perf_counter_ns() + int(_CLOSE_BUDGET_S * 0.4 * 1e9)

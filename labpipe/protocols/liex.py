@@ -99,6 +99,8 @@ __all__ = [
     "transport_to_positions",
     "heading_pitch",
     "body_frames",
+    "CANONICAL_REFERENCE",
+    "canonical_reference",
     "canonical_frame_features",
     "canonical_features",
     "canonical_to_positions",
@@ -510,7 +512,24 @@ def transport_to_positions(features: ArrayLike, bone_lengths: ArrayLike) -> NDAr
 # rotation wraps and jumps, and an error in it swings the whole body. The
 # canonical features instead describe each frame in its own heading frame
 # and carry the heading as an unwrapped yaw angle, taken relative to one
-# frame of the window (the last observed one) by a subtraction.
+# frame of the window by a subtraction: CANONICAL_REFERENCE.
+
+CANONICAL_REFERENCE = -2
+"""The window frame (counted from the window's end) whose yaw the canonical features are relative to.
+
+-2 is the last frame a sequence-to-sequence encoder reads (the newest frame,
+-1, is the decoder's first input): the encoder's input then depends on
+nothing the newest frame brings, so a live loop can run the encoder for
+frame ``t + 1``'s forecast while it waits for that frame
+(:mod:`labpipe.live.predictor`). Bundles written before this constant
+existed used -1 and say so by lacking ``features["yaw_reference"]``
+(:func:`canonical_reference`).
+"""
+
+
+def canonical_reference(features: dict) -> int:
+    """The yaw reference (from the window's end, :data:`CANONICAL_REFERENCE`) of a bundle's ``features`` entry."""
+    return int(features.get("yaw_reference", -1))
 
 
 def heading_pitch(positions: ArrayLike) -> NDArray[np.float64]:
