@@ -133,6 +133,11 @@ def test_train_evaluate_predict_with_canonical_features(tmp_path: Path):
     exp = load_experiment(_canonical_experiment(tmp_path, root))
     data = build_data(exp)
     assert data.input_size == 8 and data.features["kind"] == "liex_canonical"
+    # the yaw is relative to the last frame the encoder reads (frame t_in - 2), in test and training windows
+    assert data.features["yaw_reference"] == -2
+    assert np.abs(data.test["mouse"][:, 48, 0]).max() == 0.0 and np.abs(data.test["mouse"][:, 49, 0]).max() > 0.0
+    drawn = data.window_transform(np.cumsum(np.ones((3, 60, 8), np.float32), axis=1), 50)
+    np.testing.assert_array_equal(drawn[:, 48, 0], 0.0)
     # zero-velocity in canonical features is zero-velocity in positions: the lie-feature baseline's numbers
     lie = build_data(load_experiment(_canonical_experiment(tmp_path, root), {"data.features": "lie", "training.loss": "l2",
                                                                               "training.augment_mirror": False}))
@@ -141,6 +146,7 @@ def test_train_evaluate_predict_with_canonical_features(tmp_path: Path):
     run = run_experiment(exp, tmp_path / "run", data=data)
     assert len(run.training.curve) == 2 and np.isfinite(run.training.curve[-1]["validation"])
     bundle = load_bundle(run.bundle_path)
+    assert bundle.features["yaw_reference"] == -2
     session = read(root / "mouse" / "S2.txt")
     pred = predict_session(bundle, session, horizon_ms=200)
     assert pred.positions.shape == (1200 - 49, 5, 1, 5, 3) and np.isfinite(pred.positions).all()

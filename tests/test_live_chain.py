@@ -48,3 +48,22 @@ def test_params_positions_batch_matches_forward_kinematics():
     params[..., 0, 3:] = rng.normal(size=(4, 2, 3))
     params[..., 0, :3] = 0.0
     np.testing.assert_allclose(params_positions(params, ChainOrder(parents)), forward_kinematics(params, parents), atol=1e-10)
+
+
+def test_root_rotation_turns_the_body_about_its_root():
+    from labpipe.live.predictor import _body_frames
+    from labpipe.protocols.liex import body_frames
+
+    parents = TREES["chain"]
+    rng = np.random.default_rng(6)
+    params = np.zeros((3, len(parents), 6))
+    params[..., :3] = rng.normal(size=(3, len(parents), 3))
+    params[..., 3] = rng.uniform(1, 5, size=(3, len(parents)))
+    params[:, 0, 3:] = rng.normal(size=(3, 3))
+    psi, theta = rng.uniform(-3, 3, 3), rng.uniform(-1.5, 1.5, 3)
+    turn = _body_frames(psi, theta)
+    np.testing.assert_allclose(turn, body_frames(psi, theta), atol=1e-15)
+    plain = forward_kinematics(params, parents)  # (3, J, 3)
+    root = plain[:, :1]
+    want = root + np.einsum("nab,njb->nja", turn, plain - root)
+    np.testing.assert_allclose(params_positions(params, ChainOrder(parents), root_rotation=turn), want, atol=1e-10)

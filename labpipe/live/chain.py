@@ -1,21 +1,26 @@
-"""Kinematics of a handful of poses, in plain floats, for the live loop.
+"""Kinematics of a handful of poses, for the live loop.
 
 :func:`labpipe.kinematics.inverse_kinematics` and
 :func:`~labpipe.kinematics.forward_kinematics` are vectorised over frames,
-with a Python loop over joints: right for a whole session, but for *one*
-pose every joint step is a dozen NumPy calls on arrays of one element, and
-the call overhead dominates (about 1.6 ms for one 21-joint fish pose,
-2 µs of arithmetic). The live loop fits one pose per frame and decodes a
-few forecast frames, so it uses these scalar versions instead: the same
+with a Python loop over joints that does a dozen NumPy calls per joint:
+right for a whole session, but for *one* pose those calls work on arrays
+of one element and their overhead dominates (about 1.6 ms for one 21-joint
+fish pose, 2 µs of arithmetic). The live loop fits one pose per frame and
+decodes a few forecast frames, so it uses these instead, with the same
 maths (``docs/kinematics.md``: bones on the local x-axis, roots with the
 identity orientation, ``"transport"`` or ``"reference"`` twist, zero-length
-bones inheriting the parent's frame, NaN spreading to the subtree), on
-Python floats with :mod:`math`. Tests check them against the vectorised
-functions to 1e-12.
+bones inheriting the parent's frame, NaN spreading to the subtree):
+
+* :func:`pose_params` fits one pose on Python floats with :mod:`math`
+  (rotations as unit quaternions ``(w, x, y, z)``);
+* :func:`params_positions` decodes the ``H x I`` poses of a forecast
+  together with rotation matrices: all local rotations in one vectorised
+  Rodrigues formula, then one ``(N, 3, 3)`` product per joint.
+
+Tests check both against the vectorised functions to 1e-10.
 
 Shapes follow the vectorised functions: a pose is ``(J, 3)``, parameters
 ``(J, 6)`` with ``(w, l, 0, 0)`` per bone and ``(0, 0, 0, p)`` per root.
-Rotations are unit quaternions ``(w, x, y, z)`` internally.
 """
 
 from __future__ import annotations
@@ -87,14 +92,14 @@ class ChainOrder:
 _NAN_PARAMS = (math.nan,) * 6
 
 
-def pose_params(pose: NDArray[np.float64], chain: ChainOrder, frames: str = "transport") -> NDArray[np.float64]:
-    """Lie parameters ``(J, 6)`` of one pose ``(J, 3)`` (per-frame bone lengths).
+def pose_params(pose: NDArray[np.float64] | list, chain: ChainOrder, frames: str = "transport") -> NDArray[np.float64]:
+    """Lie parameters ``(J, 6)`` of one pose ``(J, 3)`` (per-frame bone lengths; an array or J triples of floats).
 
     Equal to ``inverse_kinematics(pose, parents, frames=frames)`` to
     rounding. A NaN joint makes its bone and its subtree NaN.
     """
     parents = chain.parents
-    xyz = pose.tolist()
+    xyz = pose.tolist() if isinstance(pose, np.ndarray) else pose
     out = [_NAN_PARAMS] * len(parents)
     rots: dict[int, _Q | None] = {}
     for j in chain.order:
@@ -128,30 +133,63 @@ def pose_params(pose: NDArray[np.float64], chain: ChainOrder, frames: str = "tra
     return np.array(out, dtype=np.float64)
 
 
-def params_positions(params: NDArray[np.float64], chain: ChainOrder) -> NDArray[np.float64]:
-    """Positions ``(..., J, 3)`` of parameters ``(..., J, 6)``, for a few poses.
+def _rotation_matrices(w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)`` (Rodrigues).
 
-    Equal to ``forward_kinematics(params, parents)`` to rounding; loops over
-    the poses in Python, so keep the leading size small (a forecast's
-    ``H x I``).
+    ``R = I + a [w]x + b [w]x²`` with ``a = sin θ / θ``, ``b = (1 - cos θ) / θ²``;
+    below :data:`_SMALL` rad their Taylor series (no 0/0 at the identity).
     """
-    parents = chain.parents
+    sq = np.einsum("...i,...i->...", w, w)
+    theta = np.sqrt(sq)
+    small = theta < _SMALL
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - sq / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - sq / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    out = np.empty(w.shape[:-1] + (3, 3))
+    out[..., 0, 0] = 1.0 - b * (y * y + z * z)
+    out[..., 1, 1] = 1.0 - b * (x * x + z * z)
+    out[..., 2, 2] = 1.0 - b * (x * x + y * y)
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    out[..., 0, 1] = bxy - a * z
+    out[..., 1, 0] = bxy + a * z
+    out[..., 0, 2] = bxz + a * y
+    out[..., 2, 0] = bxz - a * y
+    out[..., 1, 2] = byz - a * x
+    out[..., 2, 1] = byz + a * x
+    return out
+
+
+def params_positions(params: NDArray[np.float64], chain: ChainOrder,
+                     root_rotation: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """Positions ``(..., J, 3)`` of parameters ``(..., J, 6)``, for a few poses at once.
+
+    Equal to ``forward_kinematics(params, parents)`` to rounding. Every
+    joint's local rotation is built at once (Rodrigues, vectorised over
+    poses and joints); the chain is then walked parent before child, one
+    ``(N, 3, 3)`` product per joint for all ``N`` poses together: a forecast
+    of ``H x I`` poses costs a few NumPy calls per joint, not per pose.
+
+    ``root_rotation`` ``(..., 3, 3)``, if given, turns each pose's roots
+    (and so the whole body about its root positions) by that rotation:
+    ``R @ x`` for a body drawn in a frame ``R`` maps to the world, such as
+    the heading frames of the canonical Lie-X features.
+    """
     lead = params.shape[:-2]
-    flat = params.reshape((-1,) + params.shape[-2:]).tolist()
-    out = np.empty((len(flat), len(parents), 3))
-    for n, rows in enumerate(flat):
-        rots: dict[int, _Q] = {}
-        pos: dict[int, tuple[float, float, float]] = {}
-        for j in chain.order:
-            wx, wy, wz, tx, ty, tz = rows[j]
-            q = _from_rotvec(wx, wy, wz)
-            p = parents[j]
-            if p < 0:
-                rots[j], pos[j] = q, (tx, ty, tz)
-            else:
-                rots[j] = r = _mul(rots[p], q)
-                ox, oy, oz = _rotate_q(r, (tx, ty, tz))
-                px, py, pz = pos[p]
-                pos[j] = (px + ox, py + oy, pz + oz)
-            out[n, j] = pos[j]
-    return out.reshape(lead + (len(parents), 3))
+    n_j = params.shape[-2]
+    flat = params.reshape((-1, n_j, 6))
+    local = _rotation_matrices(flat[..., :3])  # (N, J, 3, 3)
+    t = flat[..., 3:6, None]  # (N, J, 3, 1)
+    rot = np.empty_like(local)
+    pos = np.empty(flat.shape[:2] + (3,))
+    parents = chain.parents
+    turn = None if root_rotation is None else np.reshape(root_rotation, (-1, 3, 3))
+    for j in chain.order:
+        p = parents[j]
+        if p < 0:
+            rot[:, j] = local[:, j] if turn is None else turn @ local[:, j]
+            pos[:, j] = t[:, j, :, 0]
+        else:
+            np.matmul(rot[:, p], local[:, j], out=rot[:, j])
+            pos[:, j] = pos[:, p] + (rot[:, j] @ t[:, j])[..., 0]
+    return pos.reshape(lead + (n_j, 3))

@@ -172,20 +172,25 @@ class _LiexCodec:
         self.lengths = Ring(t_in, (n_ind, n_joints))
         self.root = np.zeros((n_ind, 3))
 
-    def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _smooth(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The newest smoothed pose ``(I, J, 3)``; also sets :attr:`root`."""
         if self.raw.count == 0:  # edge padding: the first frame fills the smoothing taps
             for _ in range(self.taps - 1):
                 self.raw.push(pose)
         self.raw.push(pose)
-        smooth = self.raw.window().mean(axis=0)  # (I, J, 3)
+        smooth = self.raw.window().mean(axis=0) if self.taps > 1 else np.asarray(pose, dtype=np.float64)
         self.root = smooth[:, 0].copy()
-        params = np.stack([pose_params(s - s[:1], self.chain, self.frames) for s in smooth])  # (I, J, 6)
+        return smooth
+
+    def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
+        smooth = self._smooth(pose)
+        params = np.array([pose_params(s - s[:1], self.chain, self.frames) for s in smooth])  # (I, J, 6)
         self.lengths.push(params[..., 3])
         return params[:, 1:, self.cols].reshape(len(smooth), -1)  # (I, F), rotation_/transport_features
 
     def decode(self, feats: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(H, I, F)`` features -> ``(H, I, J, 3)`` positions."""
-        lengths = np.median(self.lengths.window(), axis=0)  # (I, J)
+        lengths = _window_median(self.lengths.window())  # (I, J)
         h, i, _ = feats.shape
         params = np.zeros((h, i, len(self.chain.parents), 6))
         params[:, :, 1:, self.cols] = feats.reshape(h, i, -1, len(self.cols))
@@ -197,16 +202,28 @@ class _LiexCodec:
         self.lengths.reset()
 
 
-def _heading_pitch(d: NDArray[np.float64]) -> tuple[float, float]:
-    """Yaw and pitch (radians) of the first bone ``d`` (joint 1 - joint 0): :func:`labpipe.protocols.liex.heading_pitch` for one pose."""
-    dx, dy, dz = d.tolist()
-    return math.atan2(dy, dx), math.atan2(dz, math.hypot(dx, dy))
+def _window_median(rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.median(rows, axis=0)`` for a window of finite rows, in two NumPy calls instead of a dozen."""
+    n = len(rows)
+    k = n // 2
+    if n % 2:
+        return np.partition(rows, k, axis=0)[k]
+    return np.partition(rows, (k - 1, k), axis=0)[k - 1 : k + 1].mean(axis=0)
 
 
-def _body_frame(psi: float, theta: float) -> NDArray[np.float64]:
-    """:func:`labpipe.protocols.liex.body_frames` for one pose, ``(3, 3)``."""
-    cp, sp, ct, st = math.cos(psi), math.sin(psi), math.cos(theta), math.sin(theta)
-    return np.array([[cp * ct, -sp, -cp * st], [sp * ct, cp, -sp * st], [st, 0.0, ct]])
+def _body_frames(psi: NDArray[np.float64], theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`labpipe.protocols.liex.body_frames` for a forecast's few poses, ``(...,) -> (..., 3, 3)`` (fewer NumPy calls)."""
+    cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
+    out = np.zeros(np.shape(psi) + (3, 3))
+    out[..., 0, 0] = cp * ct
+    out[..., 0, 1] = -sp
+    out[..., 0, 2] = -cp * st
+    out[..., 1, 0] = sp * ct
+    out[..., 1, 1] = cp
+    out[..., 1, 2] = -sp * st
+    out[..., 2, 0] = st
+    out[..., 2, 2] = ct
+    return out
 
 
 class _CanonicalCodec(_LiexCodec):
@@ -234,31 +251,45 @@ class _CanonicalCodec(_LiexCodec):
         self.anchor = np.zeros(n_ind)
 
     def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
-        if self.raw.count == 0:
-            for _ in range(self.taps - 1):
-                self.raw.push(pose)
-        self.raw.push(pose)
-        smooth = self.raw.window().mean(axis=0)  # (I, J, 3)
-        self.root = smooth[:, 0].copy()
-        x = smooth - smooth[:, :1]
-        hp = np.array([_heading_pitch(xi[1]) for xi in x])  # (I, 2), as liex.heading_pitch
-        params = np.stack([pose_params(xi @ _body_frame(*h), self.chain, "transport")  # B^T x_k, heading frame
-                           for xi, h in zip(x, hp)])  # (I, J, 6)
-        self.lengths.push(params[..., 3])
-        self._unwrap(hp[:, 0])
-        shape = params[:, 2:, 1:3].reshape(len(x), -1)
-        return np.concatenate([hp, shape], axis=-1)
+        # Plain floats per individual: a handful of NumPy calls per frame instead of ~30 (each of
+        # which costs more than its arithmetic here, and more again when the loop has slept).
+        smooth = self._smooth(pose)
+        n_ind = len(smooth)
+        out = np.empty((n_ind, 2 + 2 * (len(self.chain.parents) - 2)))
+        lengths = np.empty((n_ind, len(self.chain.parents)))
+        psis = []
+        for i, s in enumerate(smooth.tolist()):
+            ox, oy, oz = s[0]
+            rel = [(x - ox, y - oy, z - oz) for x, y, z in s]
+            dx, dy, dz = rel[1]
+            psi, theta = math.atan2(dy, dx), math.atan2(dz, math.hypot(dx, dy))  # liex.heading_pitch
+            cp, sp, ct, st = math.cos(psi), math.sin(psi), math.cos(theta), math.sin(theta)
+            # B^T x_k with B = liex.body_frames(psi, theta): the body in its heading frame
+            body = [(cp * ct * x + sp * ct * y + st * z, -sp * x + cp * y, -cp * st * x - sp * st * y + ct * z)
+                    for x, y, z in rel]
+            params = pose_params(body, self.chain, "transport")  # (J, 6)
+            lengths[i] = params[:, 3]
+            out[i, 0], out[i, 1] = psi, theta
+            out[i, 2:] = params[2:, 1:3].ravel()
+            psis.append(psi)
+        self.lengths.push(lengths)
+        self._unwrap(psis)
+        return out
 
-    def _unwrap(self, psi: NDArray[np.float64]) -> None:
+    def _unwrap(self, psi: list[float]) -> None:
         if self._last_wrapped is None:
-            self._last_unwrapped = psi.copy()
-            self.anchor = psi.copy()  # cached model terms hold the yaw relative to this
+            self._last_unwrapped = np.array(psi)
+            self.anchor = self._last_unwrapped.copy()  # cached model terms hold the yaw relative to this
         else:
-            step = np.mod(psi - self._last_wrapped + np.pi, 2 * np.pi) - np.pi
-            # np.unwrap keeps a step of exactly +pi as +pi
-            step = np.where((step == -np.pi) & (psi - self._last_wrapped > 0), np.pi, step)
-            self._last_unwrapped = self._last_unwrapped + step
-        self._last_wrapped = psi
+            steps = []
+            for now, before in zip(psi, self._last_wrapped):
+                d = now - before
+                step = (d + math.pi) % (2 * math.pi) - math.pi  # as np.mod: the sign of the divisor
+                if step == -math.pi and d > 0:  # np.unwrap keeps a step of exactly +pi as +pi
+                    step = math.pi
+                steps.append(step)
+            self._last_unwrapped = self._last_unwrapped + np.array(steps)
+        self._last_wrapped = list(psi)
         self.yaw.push(self._last_unwrapped)
 
     def ref_yaw(self) -> NDArray[np.float64]:
@@ -273,16 +304,14 @@ class _CanonicalCodec(_LiexCodec):
         return out
 
     def decode(self, feats: NDArray[np.float64]) -> NDArray[np.float64]:
-        from labpipe.protocols.liex import body_frames
-
-        lengths = np.median(self.lengths.window(), axis=0)  # (I, J)
+        lengths = _window_median(self.lengths.window())  # (I, J)
         h, i, _ = feats.shape
         params = np.zeros((h, i, len(self.chain.parents), 6))
         params[:, :, 2:, 1:3] = feats[..., 2:].reshape(h, i, -1, 2)
         params[:, :, 1:, 3] = lengths[None, :, 1:]
-        body = params_positions(params, self.chain)  # (H, I, J, 3), first bone on +x
-        frames = body_frames(feats[..., 0] + self.ref_yaw()[None], feats[..., 1])  # (H, I, 3, 3)
-        return np.einsum("hiab,hikb->hika", frames, body) + self.root[None, :, None, :]
+        frames = _body_frames(feats[..., 0] + self.ref_yaw()[None], feats[..., 1])  # (H, I, 3, 3)
+        # the body drawn with its first bone on +x, turned into the world by its heading frame
+        return params_positions(params, self.chain, root_rotation=frames) + self.root[None, :, None, :]
 
     def reset(self) -> None:
         super().reset()
@@ -324,7 +353,7 @@ class _SessionLieCodec:
         return lf.normalize(raw)
 
     def decode(self, feats: NDArray[np.float64]) -> NDArray[np.float64]:
-        lengths = np.median(self.lengths.window(), axis=0)  # (I, J)
+        lengths = _window_median(self.lengths.window())  # (I, J)
         pos = self.lf.decode(np.swapaxes(feats, 0, 1), self.root, lengths)  # (I, H, J, D)
         return np.swapaxes(pos, 0, 1)
 
