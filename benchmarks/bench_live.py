@@ -7,15 +7,16 @@ for every frame a POSE message (the forecast 200 ms ahead) plus each rule
 firing, written to the serial link, whose far end is the controller
 emulator on a pty. Latency = pose received -> serial bytes written
 (``write()`` returned), from the event log. Overruns are frames whose work
-was not done when the next frame was due. The Kalman predictor runs the
-same way beside each model.
+(including the work ahead for the next frame: HMR's encoder) was not done
+when the next frame was due. The Kalman predictor runs the same way beside
+each model.
 
 Triggers (part ``triggers``): ``labpipe live --replay S2 --evaluate`` with
 ``rigs/examples/mouse_region.toml`` for each given mouse bundle: the rig's
 rules scored on the forecast, on a Kalman extrapolation and on the
 observed pose, against what the mouse really did next.
 
-    python benchmarks/bench_live.py --mouse runs/mouse_hmr_canonical --fish runs/fish_hmr_canonical
+    python benchmarks/bench_live.py --mouse runs/mouse_hmr_canonical_small_ema --fish runs/fish_hmr_canonical
 """
 
 from __future__ import annotations
@@ -111,28 +112,39 @@ def latency_run(species: str, bundle: Path | None, predictor: str, frames: int, 
     fr = data["frames"]
     lat = serial_latency_ms(fr, data["serial"])
     proc = (fr["t_done_ns"] - fr["t_recv_ns"]) / 1e6
+    ahead = (fr["t_ready_ns"] - fr["t_done_ns"]) / 1e6  # writer hand-over and the work ahead (HMR's encoder)
     return {
         "frames": len(fr), "messages": len(lat), "overruns": int(fr["overrun"].sum()),
         "forecasts": int(fr["forecast"].sum()),
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max()),
         "proc_p50": float(np.percentile(proc, 50)), "proc_p99": float(np.percentile(proc, 99)),
+        "ahead_p50": float(np.percentile(ahead, 50)), "ahead_p99": float(np.percentile(ahead, 99)),
         "failed": int((data["serial"]["status"] == b"failed").sum()),
         "dropped": int((data["serial"]["status"] == b"dropped").sum()),
     }
 
 
+def _shown(path: Path) -> str:
+    """A bundle path as the docs show it: relative to the repository when inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def bench_latency(bundles: dict[str, Path], frames: int) -> str:
-    rows = ["| species | predictor | frames | messages | overruns | p50 ms | p99 ms | max ms | loop p50 ms | loop p99 ms | failed / dropped |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    rows = ["| species | predictor | frames | messages | overruns | p50 ms | p99 ms | max ms | loop p50 ms | loop p99 ms "
+            "| ahead p50 ms | ahead p99 ms | failed / dropped |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for species, bundle in bundles.items():
             for predictor, b in (("model", bundle), ("kalman", None)):
                 r = latency_run(species, b, predictor, frames, tmp)
-                name = f"hmr (`{bundle}`)" if predictor == "model" else "kalman"
+                name = f"hmr (`{_shown(bundle)}`)" if predictor == "model" else "kalman"
                 rows.append(f"| {species} | {name} | {r['frames']} | {r['messages']} | {r['overruns']} | {r['p50']:.3f} "
                             f"| {r['p99']:.3f} | {r['max']:.2f} | {r['proc_p50']:.3f} | {r['proc_p99']:.3f} "
-                            f"| {r['failed']} / {r['dropped']} |")
+                            f"| {r['ahead_p50']:.3f} | {r['ahead_p99']:.3f} | {r['failed']} / {r['dropped']} |")
                 print(rows[-1], flush=True)
     return "\n".join(rows)
 
@@ -169,8 +181,11 @@ def main() -> None:
         text = (f"{machine()}\n\n{args.frames} poses replayed at {RATE_HZ:g} Hz through `labpipe live` to the "
                 "controller emulator on a pseudo-terminal; every frame sends a POSE message (the forecast 200 ms "
                 "ahead) and each rule firing a TRIGGER; the emulator runs in its own process, as a board would. "
-                "Latency: pose received -> serial bytes written, per message; loop: pose received -> rules done. Overruns: frames still in work when the next was due "
-                "(none is skipped). `python benchmarks/bench_live.py --part latency`.\n\n" + body)
+                "Latency: pose received -> serial bytes written, per message; loop: pose received -> rules done; "
+                "ahead: rules done -> ready for the next pose (waiting for the serial writer, then the work "
+                "ahead: HMR's encoder for the next window). Overruns: frames whose work, the work ahead included, "
+                "was not done when the next frame was due (none is skipped). "
+                "`python benchmarks/bench_live.py --part latency`.\n\n" + body)
         if not args.no_write:
             write_section(args.out, "live-latency", "Closed loop: latency", text)
     if args.part in ("triggers", "all"):

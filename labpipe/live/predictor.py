@@ -11,10 +11,14 @@ and asks :meth:`forecast` for the poses of the next ``H`` model frames,
     ring buffer of the last ``T_in`` frames; a forecast runs the network
     over that buffer (the HMR encoder reads the whole window at once, so
     the window itself is the model's work, not re-work) and maps the
-    predicted features back to positions. For HMR the encoder's per-frame
-    terms (embedding, input term, first-step recurrent products:
-    :meth:`labpipe.models.hmr.HMR.frame_terms`) are cached per frame too,
-    so a forecast starts at the encoder's first window-wide step.
+    predicted features back to positions. For HMR three things keep the
+    pose's path short: the encoder's per-frame terms (embedding, input
+    term, first-step recurrent products: :meth:`labpipe.models.hmr.HMR.frame_terms`)
+    are cached per frame; the encoder, which reads every window frame but
+    the newest, runs *ahead* (:meth:`ModelForecaster.prepare`, called by the
+    loop once a frame's messages are written) for the next window; and the
+    decoder runs in NumPy (:class:`labpipe.models.hmr_numpy.HMRDecoderNumpy`),
+    so a pose meets its features, the decoder and the decoding to positions.
 :class:`KalmanForecaster`
     the constant-acceleration Kalman filter closed-loop tools use today,
     on joint positions, over the same kind of ring buffer (the filter's
