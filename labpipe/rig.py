@@ -53,7 +53,7 @@ from __future__ import annotations
 import difflib
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -230,12 +230,20 @@ class Rig:
         return bind_rules(self.rules, skeleton, individuals)
 
     def engine(self, skeleton: Skeleton, fps: float | None = None, individuals: Sequence[str] | None = None,
-               units: str | None = None) -> RuleEngine:
-        """A :class:`~labpipe.live.rules.RuleEngine` for these rules (``fps`` default: the rig's)."""
+               units: str | None = None, observed: bool = False) -> RuleEngine:
+        """A :class:`~labpipe.live.rules.RuleEngine` for these rules (``fps`` default: the rig's).
+
+        ``observed=True`` evaluates every rule at lead 0, on the pose just
+        seen (speeds from its last two frames): observed-pose triggering,
+        as :func:`labpipe.live.score.compare_triggers` scores it.
+        """
         rate = fps if fps is not None else self.fps
         if rate is None:
             raise InputError(self.path, "no fps: give the stream's frame rate (the rig file has no 'fps')")
-        return RuleEngine(self.bind(skeleton, individuals, units), skeleton, rate)
+        bound = self.bind(skeleton, individuals, units)
+        if observed:
+            bound = bind_rules([replace(r, lead_ms=0.0) for r in self.rules], skeleton, individuals)
+        return RuleEngine(bound, skeleton, rate)
 
 
 # ------------------------------------------------------------------ reading

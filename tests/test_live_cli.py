@@ -198,3 +198,23 @@ def test_cli_dry_run_evaluate_and_info(assets, tmp_path):
                                   "0.0.0.0:0", "--dry-run", "--log", str(tmp_path / "u.h5")])
     assert r.exit_code == 1 and "--allow-remote" in r.output
     assert not (tmp_path / "u.h5").exists()
+
+
+@pytest.mark.parametrize("predictor", ["observed", "kalman"])
+def test_fast_replay_fires_as_the_offline_scoring(assets, tmp_path, predictor):
+    """A replay at any rate keeps the recording's clock, and --predictor observed is the rules at lead 0:
+    the live loop's firings are the offline scoring's, frame for frame."""
+    from labpipe.live.app import evaluate_replay
+
+    rig = write_rig(tmp_path, None).read_text().replace("lead_ms = 0\n", "lead_ms = 0\nrefractory_ms = 400\n")
+    rig = rig.replace("hysteresis = 5.0\n", "hysteresis = 5.0\nrefractory_ms = 1000\n")
+    (tmp_path / "rig.toml").write_text(rig)
+    opts = LiveOptions(predictor=predictor, replay=assets / "mouse.h5", rate_hz=None, dry_run=True,
+                       log=tmp_path / "log.h5")
+    stats, log_path = run_live(tmp_path / "rig.toml", opts, echo=lambda s: None)
+    _, rows = evaluate_replay(tmp_path / "rig.toml", None, assets / "mouse.h5")
+    fired = read_event_log(log_path)["firings"]
+    names = {"west": 0, "fast": 1}  # rule ids in file order
+    for row in rows:
+        if row.trigger == predictor:
+            assert row.score.n_fires == int((fired["rule_id"] == names[row.rule]).sum()) > 0, row

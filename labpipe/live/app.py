@@ -150,7 +150,7 @@ def run_live(rig_path: str | Path, opts: LiveOptions, echo: Callable[[str], None
     n_ind = session.n_individuals if session is not None else int(opts.individuals)
     units = session.units if session is not None else rig.units
     engine = rig.engine(skeleton, fps=fps, individuals=session.individuals if session is not None else None,
-                        units=units)
+                        units=units, observed=opts.predictor == "observed")
     horizon_ms = max(rig.max_lead_ms, opts.pose_lead_ms or 0.0, 1000.0 / fps)
     forecaster = _forecaster(opts, bundle, skeleton, fps, horizon_ms, n_ind)
     dims = session.n_dims if session is not None else _model_dims(bundle)
@@ -203,8 +203,10 @@ def run_live(rig_path: str | Path, opts: LiveOptions, echo: Callable[[str], None
     pose_lead = None if opts.pose_lead_ms is None else opts.pose_lead_ms / 1000.0
     stats = LoopStats()
     try:
+        # a replay's rules keep the recording's clock at any replay rate; a live stream's, the receive time
+        clock = fps if isinstance(src, ReplaySource) else None
         stats = run_loop(src, forecaster, engine, link, log, period_ns=period, pose_lead_s=pose_lead,
-                         pose_joints=joints, stop=stop, max_frames=opts.max_frames)
+                         pose_joints=joints, stop=stop, max_frames=opts.max_frames, frame_clock_hz=clock)
     except KeyboardInterrupt:
         echo("interrupted")
     finally:

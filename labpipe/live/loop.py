@@ -109,6 +109,7 @@ def run_loop(
     pose_joints: list[int] | None = None,
     stop: threading.Event | None = None,
     max_frames: int | None = None,
+    frame_clock_hz: float | None = None,
 ) -> LoopStats:
     """Run the loop over ``frames`` until the source ends, ``stop`` is set, or ``max_frames``.
 
@@ -127,6 +128,12 @@ def run_loop(
     pose_joints
         Joints (indices) that POSE message carries, default all; a message
         holds at most 61 numbers (:mod:`labpipe.live.protocol`).
+    frame_clock_hz
+        The rules' clock (refractory periods): ``None`` takes each pose's
+        receive time, right for a live stream; a rate takes frame
+        ``index / frame_clock_hz`` seconds, the recording's own time, right
+        for a replay at any speed (a fast rehearsal then fires as the real
+        recording would).
     """
     stats = LoopStats()
     nan_pose: NDArray[np.float64] | None = None
@@ -147,7 +154,7 @@ def run_loop(
         forecaster.push(fr.pose)
         forecast = forecaster.forecast()
         t_forecast = time.perf_counter_ns()
-        t_s = fr.t_recv_ns / 1e9
+        t_s = fr.t_recv_ns / 1e9 if frame_clock_hz is None else fr.index / frame_clock_hz
         firings = rules.step(fr.index, t_s, fr.pose, forecast, horizon_s if forecast is not None else None)
         for fi in firings:
             seq = -1
