@@ -29,6 +29,7 @@ def test_tables_and_summary(tmp_path: Path):
     text = "\n".join(summarize_event_log(data))
     assert "frames: 5" in text and "1 overruns" in text and "enter 1" in text
     assert "serial bytes written: p50 0.500 ms" in text and "not JSON" in text
+    assert "ready for the next pose (writer, work ahead): p50 0.000 ms" in text  # 10 ns
     with pytest.raises(InputError, match="already exists"):
         EventLog(tmp_path / "log.h5")
 

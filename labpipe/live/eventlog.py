@@ -229,6 +229,10 @@ def summarize_event_log(log: dict[str, Any]) -> list[str]:
                      f"{int(fr['overrun'].sum())} overruns")
         lines.append(f"pose received -> rules done: p50 {_pct(proc, 50):.3f} ms, p99 {_pct(proc, 99):.3f} ms, "
                      f"max {proc.max():.3f} ms")
+        if "t_ready_ns" in fr.dtype.names:  # schema 2
+            ahead = (fr["t_ready_ns"] - fr["t_done_ns"]) / 1e6
+            lines.append(f"rules done -> ready for the next pose (writer, work ahead): p50 {_pct(ahead, 50):.3f} ms, "
+                         f"p99 {_pct(ahead, 99):.3f} ms")
         lat = serial_latency_ms(fr, se)
         if len(lat):
             lines.append(f"pose received -> serial bytes written: p50 {_pct(lat, 50):.3f} ms, "
