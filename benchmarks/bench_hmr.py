@@ -250,10 +250,13 @@ def h36m() -> str:
     ])
 
 
+ZV_WALKING = {"80": 0.39, "160": 0.68, "320": 0.99, "400": 1.15, "1000": 1.32}  # zero-velocity, docs "Human3.6M (Table 1)"
+
+
 def longterm() -> str:
     """50 s of walking from a 2 s seed, every Human3.6M bundle in runs/ beside zero-velocity."""
     from labpipe.io.h36m import expmap_to_positions
-    from labpipe.longterm import assess, rollout
+    from labpipe.longterm import assess, joint_speeds, rollout
     from labpipe.protocols import h36m as P
     from labpipe.skeleton import load_skeleton
 
@@ -265,8 +268,9 @@ def longterm() -> str:
     ref_lengths = np.linalg.norm(sk.offsets, axis=1)
     ref_lengths[sk.parents < 0] = 0.0
     seed_frames, frames = 50, 1250
-    rows = ["| model | frames | max bone-length rel. error | mean speed last 10 s (mm/s) | recorded mean | max speed | 2 x recorded max | frozen | exploded |",
-            "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| model | frames | max bone-length rel. error | mean speed last 10 s (mm/s) | recorded mean | max speed | "
+            "2 x recorded max | frozen | exploded | mean speed per 10 s (mm/s) | S5 walking Euler error 80 / 160 / 320 / 400 / 1000 ms |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     candidates = [("zero_velocity", None)] + [(p.name, p) for p in sorted(RUNS.glob("h36m_*")) if (p / "model.json").exists()]
     for name, path in candidates:
         if path is None:
@@ -280,12 +284,28 @@ def longterm() -> str:
             model = bundle.build()
         seed = stats.normalize(walk[:seed_frames])
         pred = stats.unnormalize(rollout(model, seed, frames).astype(np.float64))
-        r = assess(expmap_to_positions(pred, sk, root="origin"), recorded, sk.parents, ref_lengths, P.FPS)
+        euler = (bundle.metrics.get("test", {}).get("walking", {}).get("euler") if path is not None else ZV_WALKING)
+        short = " / ".join(f"{euler[str(ms)]:.2f}" for ms in (80, 160, 320, 400, 1000)) if euler else "–"
+        positions = expmap_to_positions(pred, sk, root="origin")
+        r = assess(positions, recorded, sk.parents, ref_lengths, P.FPS)
+        speed = joint_speeds(positions, P.FPS).mean(axis=1)  # (T - 1,) mean over joints
+        block = int(10 * P.FPS)
+        profile = " / ".join(f"{speed[k : k + block].mean():.0f}" for k in range(0, len(speed), block))
         rows.append(f"| {name} | {r.frames} | {r.bone_length_rel_error:.1e} | {r.last_10s_mean_speed:.0f} | "
                     f"{r.recorded_mean_speed:.0f} | {r.max_speed:.0f} | {2 * r.recorded_max_speed:.0f} | "
-                    f"{'yes' if r.frozen else 'no'} | {'yes' if r.exploded else 'no'} |")
+                    f"{'yes' if r.frozen else 'no'} | {'yes' if r.exploded else 'no'} | {profile} | {short} |")
+    notes = (
+        "Bundles: `labpipe train benchmarks/experiments/<name>.toml -o runs/<name>` (walking of S1, S6, S7, S8, S9, "
+        "S11; validation from held-out blocks of those). `h36m_walking_hmr` is trained on 1 s outputs, "
+        "`h36m_walking_hmr_2s` on 2 s (the one change, made after the first slowed to 213 mm/s over its last 20 s); "
+        "`h36m_walking_res_gru` (hidden 256) and `h36m_walking_lstm3lr` (3 x 256) are the baselines at widths this "
+        "CPU trains in minutes (the papers: 1024 and 1000). Every model here predicts exponential maps, so forward "
+        "kinematics keeps every bone length whatever it predicts; only coordinate models (XYZ) could break them. "
+        "Frozen: mean joint speed over the last 10 s below half the recording's; exploded: non-finite or faster "
+        "than twice the recording's fastest joint.")
     return "\n".join([header(), "", f"Subject 5 walking (subaction 1) at 25 fps: a {seed_frames}-frame (2 s) seed, then "
-                       f"{frames} predicted frames (50 s); positions by exp-map FK, body-centred.", "", *rows])
+                       f"{frames} predicted frames (50 s); positions by exp-map FK, body-centred.", "", notes, "",
+                       *rows])
 
 
 def main() -> None:
