@@ -157,7 +157,7 @@ def bench_triggers(bundles: list[Path]) -> str:
         write_session(s, path)
         for b in bundles:
             table, _ = evaluate_replay(RIGS["mouse"], b, path)
-            out.append(f"Model `{b}`:\n\n{table}")
+            out.append(f"Model `{_shown(b)}`:\n\n{table}")
             print(out[-1], flush=True)
     return "\n".join(out)
 
