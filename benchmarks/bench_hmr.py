@@ -221,30 +221,39 @@ def _reference_metric_probe(exp, species: str) -> dict[str, dict[str, list[float
     return out
 
 
+H36M_EXPERIMENTS = ("h36m_hmr", "h36m_hmr_zero_ema")  # one model on all 15 actions each
+
+
 def h36m() -> str:
-    """The Human3.6M bundle in runs/h36m_hmr beside zero-velocity and the published rows."""
-    exp = load_experiment(EXPERIMENTS / "h36m_hmr.toml")
-    bundle_dir = RUNS / exp.name
-    if not (bundle_dir / "model.json").exists():
-        return f"No bundle in runs/{exp.name}; train it with `labpipe train benchmarks/experiments/h36m_hmr.toml -o runs/{exp.name}`."
-    data = build_data(exp)
-    bundle = load_bundle(bundle_dir)
-    hmr = evaluate_model(bundle.build(), data, 50, 100)
+    """Every all-actions Human3.6M bundle in runs/ beside zero-velocity and the published rows."""
+    present = [n for n in H36M_EXPERIMENTS if (RUNS / n / "model.json").exists()]
+    if not present:
+        return ("No bundle in runs/; train one with `labpipe train benchmarks/experiments/h36m_hmr.toml "
+                "-o runs/h36m_hmr` (or any of " + ", ".join(H36M_EXPERIMENTS) + ").")
+    exp = load_experiment(EXPERIMENTS / f"{present[0]}.toml")
+    data = build_data(exp)  # the same data for each: they differ in model and training only
     zv = evaluate_model(build_model("zero_velocity", input_size=data.input_size), data, 50, 100)
+    results, notes = {}, []
+    for name in present:
+        bundle = load_bundle(RUNS / name)
+        results[name] = evaluate_model(bundle.build(), data, 50, 100)
+        m = bundle.metrics
+        notes.append(f"- `{name}`: `labpipe train benchmarks/experiments/{name}.toml -o runs/{name}`; "
+                     f"{len(bundle.curve)} epochs of 500 batches of 16, best epoch {m.get('best_epoch', -1) + 1}, "
+                     f"{m.get('train_wall_s', 0) / 60:.0f} min.")
     rows = {}
-    for action in hmr:
-        rows[f"{action} HMR"] = hmr[action]
+    for action in zv:
+        for name in present:
+            rows[f"{action} {name}"] = results[name][action]
         rows[f"{action} zero-velocity"] = zv[action]
-    paper = {f"{a} HMR": v for a, v in PAPER_TABLE1_HMR.items()}
-    paper.update({f"{a} HMR": v for a, v in RES_GRU_PUBLISHED.items()})
-    m = bundle.metrics
+    paper = {f"{a} {present[0]}": v for a, v in PAPER_TABLE1_HMR.items()}
+    paper.update({f"{a} {present[0]}": v for a, v in RES_GRU_PUBLISHED.items()})
     return "\n".join([
         header(), "",
-        f"`labpipe train benchmarks/experiments/h36m_hmr.toml -o runs/h36m_hmr` (one model, all 15 actions of S1, S6, "
-        f"S7, S8, S9, S11; validation from held-out blocks of those subjects; test on S5's SRNN windows): "
-        f"{len(bundle.curve)} epochs of 500 batches of 16, best epoch {m.get('best_epoch', -1) + 1}. The "
-        "'(paper)' rows are the HMR paper's HMR row for Greeting, Posing and Walking Dog, and Res-GRU's "
-        "published 80-400 ms figures for Walking, Eating and Smoking.", "",
+        "One model per experiment on all 15 actions of S1, S6, S7, S8, S9, S11; validation from held-out blocks "
+        "of those subjects; test on S5's SRNN windows. The '(paper)' rows are the HMR paper's HMR row for "
+        "Greeting, Posing and Walking Dog, and Res-GRU's published 80-400 ms figures for Walking, Eating and "
+        "Smoking.", "", *notes, "",
         format_table(rows, data.fps, "euler", title="mean Euler-angle error (Martinez protocol)", paper=paper), "",
         format_table(rows, data.fps, "mpjpe_mm", title="mean per-joint position error, body-centred (mm)"),
     ])
