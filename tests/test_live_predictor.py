@@ -250,3 +250,40 @@ def test_numpy_decoder_equals_torch_decoder(cfg):
     got = HMRDecoderNumpy(model)(*(s.numpy() for s in states), x[:, -1].numpy(), 9)
     assert got.dtype == np.float32 and got.shape == (3, 9, 7)
     np.testing.assert_allclose(got, want, atol=2e-5, rtol=1e-5)
+
+
+def test_a_missing_first_bone_interrupts_the_yaw_only_for_a_window(mouse):
+    """One frame without a heading used to make every later canonical yaw NaN, live and offline."""
+    from labpipe.predict import predict_session
+    from labpipe.protocols.liex import unwrap_yaw
+    from labpipe.session import Session
+
+    rng = np.random.default_rng(0)
+    psi = np.cumsum(rng.normal(0, 0.8, size=60))
+    wrapped = np.angle(np.exp(1j * psi))
+    np.testing.assert_allclose(unwrap_yaw(wrapped), np.unwrap(wrapped))
+    gappy = wrapped.copy()
+    gappy[[0, 10, 11, 30]] = np.nan
+    got = unwrap_yaw(gappy)
+    assert np.isnan(got[[0, 10, 11, 30]]).all() and np.isfinite(np.delete(got, [0, 10, 11, 30])).all()
+    # each finite step is the shorter way round from the last finite yaw
+    fin = np.flatnonzero(np.isfinite(gappy))
+    steps = np.diff(got[fin])
+    assert (np.abs(steps) <= np.pi + 1e-12).all()
+    np.testing.assert_allclose(np.angle(np.exp(1j * got[fin])), gappy[fin], atol=1e-12)
+
+    kp = mouse.keypoints[:80].copy()
+    kp[20, 0, 1] = np.nan  # the first bone's far joint: no heading in frame 20
+    session = Session(keypoints=kp, skeleton=mouse.skeleton, fps=mouse.fps, units=mouse.units)
+    bundle = tiny_bundle("liex_canonical", "mouse", yaw_reference=-2)
+    pred = predict_session(bundle, session, 200.0, "s")
+    live = ModelForecaster(bundle, mouse.skeleton, horizon_ms=200)
+    for t in range(80):
+        live.push(kp[t])
+        fc = live.forecast()
+        if t < 32:  # 12 complete frames are needed after frame 20
+            assert fc is None or t < 20
+            continue
+        assert np.isfinite(fc).all()
+        np.testing.assert_allclose(live.last_features, pred.features[t - 11], atol=1e-4)
+        live.prepare()

@@ -250,9 +250,10 @@ class _CanonicalCodec(_LiexCodec):
             raise LabpipeError(f"this labpipe reads canonical features relative to window frame -1 or -2, not {ref}")
         self.ref = ref
         self.yaw = Ring(t_in, (n_ind,))
-        self._last_wrapped: NDArray[np.float64] | None = None
-        self._last_unwrapped = np.zeros(n_ind)
-        self.anchor = np.zeros(n_ind)
+        # per individual, from its last frame with a yaw (a missing first bone leaves a NaN frame, not a NaN future)
+        self._last_wrapped: list[float | None] = [None] * n_ind
+        self._last_unwrapped = [math.nan] * n_ind
+        self.anchor = np.full(n_ind, np.nan)  # each individual's first yaw: cached model terms are relative to it
 
     def encode(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
         # Plain floats per individual: a handful of NumPy calls per frame instead of ~30 (each of
@@ -281,20 +282,26 @@ class _CanonicalCodec(_LiexCodec):
         return out
 
     def _unwrap(self, psi: list[float]) -> None:
-        if self._last_wrapped is None:
-            self._last_unwrapped = np.array(psi)
-            self.anchor = self._last_unwrapped.copy()  # cached model terms hold the yaw relative to this
-        else:
-            steps = []
-            for now, before in zip(psi, self._last_wrapped):
+        """Push the unwrapped yaw of each individual (:func:`labpipe.protocols.liex.unwrap_yaw`, one frame at a time)."""
+        row = []
+        for i, now in enumerate(psi):
+            before = self._last_wrapped[i]
+            if now != now:  # NaN: this frame has no yaw; the next one continues from the last that had
+                row.append(math.nan)
+                continue
+            if before is None:
+                unwrapped = now
+                self.anchor[i] = now
+            else:
                 d = now - before
                 step = (d + math.pi) % (2 * math.pi) - math.pi  # as np.mod: the sign of the divisor
                 if step == -math.pi and d > 0:  # np.unwrap keeps a step of exactly +pi as +pi
                     step = math.pi
-                steps.append(step)
-            self._last_unwrapped = self._last_unwrapped + np.array(steps)
-        self._last_wrapped = list(psi)
-        self.yaw.push(self._last_unwrapped)
+                unwrapped = self._last_unwrapped[i] + step
+            self._last_wrapped[i] = now
+            self._last_unwrapped[i] = unwrapped
+            row.append(unwrapped)
+        self.yaw.push(row)
 
     def ref_yaw(self) -> NDArray[np.float64]:
         """``(I,)`` unwrapped yaw of the current window's reference frame."""
@@ -320,7 +327,10 @@ class _CanonicalCodec(_LiexCodec):
     def reset(self) -> None:
         super().reset()
         self.yaw.reset()
-        self._last_wrapped = None
+        n_ind = len(self._last_wrapped)
+        self._last_wrapped = [None] * n_ind
+        self._last_unwrapped = [math.nan] * n_ind
+        self.anchor = np.full(n_ind, np.nan)
 
 
 class _SessionLieCodec:

@@ -103,6 +103,7 @@ __all__ = [
     "canonical_reference",
     "canonical_frame_features",
     "canonical_features",
+    "unwrap_yaw",
     "canonical_to_positions",
     "canonical_to_positions_torch",
     "canonical_mirror_signs",
@@ -590,6 +591,27 @@ def canonical_frame_features(positions: ArrayLike) -> NDArray[np.float64]:
     return np.concatenate([hp, shape], axis=-1)
 
 
+def unwrap_yaw(psi: ArrayLike) -> NDArray[np.float64]:
+    """``np.unwrap`` along the last axis, with NaN frames as gaps: (..., T) -> (..., T).
+
+    A NaN (a frame whose first bone is missing) stays NaN, and the next
+    finite frame is unwrapped from the last finite one before it, so one
+    missing frame does not make every later yaw NaN (as plain ``np.unwrap``
+    does). Leading NaN frames stay NaN; the first finite yaw is kept as is.
+    """
+    psi = np.asarray(psi, dtype=np.float64)
+    finite = np.isfinite(psi)
+    if finite.all():
+        return np.unwrap(psi, axis=-1)
+    idx = np.where(finite, np.arange(psi.shape[-1]), 0)
+    np.maximum.accumulate(idx, axis=-1, out=idx)  # the last finite frame at or before each frame
+    filled = np.take_along_axis(np.where(finite, psi, 0.0), idx, axis=-1)
+    # before the first finite frame the fill is 0: a step from 0 to any wrapped yaw is in (-pi, pi], kept as is
+    out = np.unwrap(filled, axis=-1)
+    out[~finite] = np.nan
+    return out
+
+
 def canonical_features(positions: ArrayLike, reference: int | None = -1) -> NDArray[np.float64]:
     """Heading-canonical features of windows, (..., T, J, 3) -> (..., T, 2 (J - 1)).
 
@@ -605,7 +627,7 @@ def canonical_features(positions: ArrayLike, reference: int | None = -1) -> NDAr
     f = canonical_frame_features(positions)
     if f.ndim < 2:
         raise ValueError(f"expected (..., T, J, 3) positions, got shape {np.shape(positions)}")
-    f[..., 0] = np.unwrap(f[..., 0], axis=-1)
+    f[..., 0] = unwrap_yaw(f[..., 0])
     if reference is not None:
         f[..., 0] -= f[..., reference : (reference + 1) or None, 0]
     return f
