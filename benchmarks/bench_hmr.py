@@ -221,7 +221,7 @@ def _reference_metric_probe(exp, species: str) -> dict[str, dict[str, list[float
     return out
 
 
-H36M_EXPERIMENTS = ("h36m_hmr", "h36m_hmr_zero_ema")  # one model on all 15 actions each
+H36M_EXPERIMENTS = ("h36m_hmr", "h36m_hmr_zero_ema", "h36m_hmr_zero_ema_seed2")  # one model on all 15 actions each
 
 
 def h36m() -> str:

@@ -228,7 +228,7 @@ def paper_numbers(tables: Sequence[MarkdownTable], group: str, metric: str) -> d
 
     ``reference`` (the Lie-X Table 2 metric) is looked up in section
     ``hmr-animals`` under the heading ``<group>: ...``; ``euler`` (Human3.6M
-    Table 1) in section ``hmr-h36m`` as the row ``<group> HMR (paper)``.
+    Table 1) in section ``hmr-h36m`` as the row ``<group> <model> (paper)``.
     """
     for t in tables:
         if metric == "reference" and t.section == "hmr-animals" and t.heading.startswith(f"{group}:") \
@@ -238,8 +238,9 @@ def paper_numbers(tables: Sequence[MarkdownTable], group: str, metric: str) -> d
                 return next(iter(paper.values()))
         if metric == "euler" and t.section == "hmr-h36m" and "Euler" in t.caption:
             _, paper = horizon_rows(t)
-            if f"{group} HMR" in paper:
-                return paper[f"{group} HMR"]
+            for label, values in paper.items():
+                if label.startswith(f"{group} "):  # "walking " is not "walkingdog ..."
+                    return values
     return None
 
 
