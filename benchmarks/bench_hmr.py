@@ -308,7 +308,8 @@ def longterm() -> str:
         "S11; validation from held-out blocks of those). `h36m_walking_hmr` is trained on 1 s outputs, "
         "`h36m_walking_hmr_2s` on 2 s (the one change, made after the first slowed to 213 mm/s over its last 20 s); "
         "`h36m_walking_res_gru` (hidden 256) and `h36m_walking_lstm3lr` (3 x 256) are the baselines at widths this "
-        "CPU trains in minutes (the papers: 1024 and 1000). Every model here predicts exponential maps, so forward "
+        "CPU trains in minutes (the papers: 1024 and 1000). Other `h36m_*` rows are the all-actions Table 1 models "
+        "(trained on 10-frame outputs): they freeze within 20 s. Every model here predicts exponential maps, so forward "
         "kinematics keeps every bone length whatever it predicts; only coordinate models (XYZ) could break them. "
         "Frozen: mean joint speed over the last 10 s below half the recording's; exploded: non-finite or faster "
         "than twice the recording's fastest joint.")
