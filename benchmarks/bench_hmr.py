@@ -259,11 +259,9 @@ def h36m() -> str:
     ])
 
 
-ZV_WALKING = {"80": 0.39, "160": 0.68, "320": 0.99, "400": 1.15, "1000": 1.32}  # zero-velocity, docs "Human3.6M (Table 1)"
-
-
 def longterm() -> str:
     """50 s of walking from a 2 s seed, every Human3.6M bundle in runs/ beside zero-velocity."""
+    from labpipe.evaluate import summary
     from labpipe.io.h36m import expmap_to_positions
     from labpipe.longterm import assess, joint_speeds, rollout
     from labpipe.protocols import h36m as P
@@ -277,23 +275,24 @@ def longterm() -> str:
     ref_lengths = np.linalg.norm(sk.offsets, axis=1)
     ref_lengths[sk.parents < 0] = 0.0
     seed_frames, frames = 50, 1250
+    walking = build_data(load_experiment(EXPERIMENTS / "h36m_walking_hmr.toml"))  # S5 walking's SRNN windows
+    zv_walking = summary(evaluate_model(build_model("zero_velocity", input_size=walking.input_size), walking, 50, 100),
+                         walking.fps)["walking"]["euler"]
     rows = ["| model | frames | max bone-length rel. error | mean speed last 10 s (mm/s) | recorded mean | max speed | "
             "2 x recorded max | frozen | exploded | mean speed per 10 s (mm/s) | S5 walking Euler error 80 / 160 / 320 / 400 / 1000 ms |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     candidates = [("zero_velocity", None)] + [(p.name, p) for p in sorted(RUNS.glob("h36m_*")) if (p / "model.json").exists()]
     for name, path in candidates:
         if path is None:
-            from labpipe.models import build_model as bm
-
             stats = P.NormStats.from_sequences([walk])
-            model = bm("zero_velocity", input_size=len(stats.dims_to_use))
+            model = build_model("zero_velocity", input_size=len(stats.dims_to_use))
         else:
             bundle = load_bundle(path)
             stats = P.NormStats.from_dict(bundle.features["norm"])
             model = bundle.build()
         seed = stats.normalize(walk[:seed_frames])
         pred = stats.unnormalize(rollout(model, seed, frames).astype(np.float64))
-        euler = (bundle.metrics.get("test", {}).get("walking", {}).get("euler") if path is not None else ZV_WALKING)
+        euler = bundle.metrics.get("test", {}).get("walking", {}).get("euler") if path is not None else zv_walking
         short = " / ".join(f"{euler[str(ms)]:.2f}" for ms in (80, 160, 320, 400, 1000)) if euler else "–"
         positions = expmap_to_positions(pred, sk, root="origin")
         r = assess(positions, recorded, sk.parents, ref_lengths, P.FPS)

@@ -53,7 +53,7 @@ from __future__ import annotations
 import difflib
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -74,6 +74,7 @@ from labpipe.live.rules import (
     RuleSpec,
     SpeedCondition,
     SphereRegion,
+    at_lead_zero,
     bind_rules,
 )
 from labpipe.skeleton import Skeleton
@@ -213,8 +214,12 @@ class Rig:
         return max((r.lead_ms for r in self.rules), default=0.0)
 
     def bind(self, skeleton: Skeleton, individuals: Sequence[str] | None = None,
-             units: str | None = None) -> tuple[BoundRule, ...]:
+             units: str | None = None, observed: bool = False) -> tuple[BoundRule, ...]:
         """The rules resolved against a stream's skeleton (and checked against its units).
+
+        ``observed=True`` binds every rule at lead 0, on the pose just seen
+        (speeds from its last two frames): observed-pose triggering, as
+        :func:`labpipe.live.score.compare_triggers` scores it.
 
         Raises
         ------
@@ -227,23 +232,15 @@ class Rig:
                                         f"the poses are on skeleton {skeleton.name}")
         if self.units is not None and units is not None and units != self.units:
             raise InputError(self.path, f"regions and thresholds are in {self.units}, the poses are in {units}")
-        return bind_rules(self.rules, skeleton, individuals)
+        return bind_rules([at_lead_zero(r) for r in self.rules] if observed else self.rules, skeleton, individuals)
 
     def engine(self, skeleton: Skeleton, fps: float | None = None, individuals: Sequence[str] | None = None,
                units: str | None = None, observed: bool = False) -> RuleEngine:
-        """A :class:`~labpipe.live.rules.RuleEngine` for these rules (``fps`` default: the rig's).
-
-        ``observed=True`` evaluates every rule at lead 0, on the pose just
-        seen (speeds from its last two frames): observed-pose triggering,
-        as :func:`labpipe.live.score.compare_triggers` scores it.
-        """
+        """A :class:`~labpipe.live.rules.RuleEngine` for these rules (``fps`` default: the rig's; ``observed``: :meth:`bind`)."""
         rate = fps if fps is not None else self.fps
         if rate is None:
             raise InputError(self.path, "no fps: give the stream's frame rate (the rig file has no 'fps')")
-        bound = self.bind(skeleton, individuals, units)
-        if observed:
-            bound = bind_rules([replace(r, lead_ms=0.0) for r in self.rules], skeleton, individuals)
-        return RuleEngine(bound, skeleton, rate)
+        return RuleEngine(self.bind(skeleton, individuals, units, observed), skeleton, rate)
 
 
 # ------------------------------------------------------------------ reading

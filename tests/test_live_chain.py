@@ -51,7 +51,6 @@ def test_params_positions_batch_matches_forward_kinematics():
 
 
 def test_root_rotation_turns_the_body_about_its_root():
-    from labpipe.live.predictor import _body_frames
     from labpipe.protocols.liex import body_frames
 
     parents = TREES["chain"]
@@ -61,8 +60,11 @@ def test_root_rotation_turns_the_body_about_its_root():
     params[..., 3] = rng.uniform(1, 5, size=(3, len(parents)))
     params[:, 0, 3:] = rng.normal(size=(3, 3))
     psi, theta = rng.uniform(-3, 3, 3), rng.uniform(-1.5, 1.5, 3)
-    turn = _body_frames(psi, theta)
-    np.testing.assert_allclose(turn, body_frames(psi, theta), atol=1e-15)
+    turn = body_frames(psi, theta)
+    c, s_, ct, st = np.cos(psi), np.sin(psi), np.cos(-theta), np.sin(-theta)
+    rz = np.array([[[a, -b, 0], [b, a, 0], [0, 0, 1]] for a, b in zip(c, s_)])
+    ry = np.array([[[a, 0, b], [0, 1, 0], [-b, 0, a]] for a, b in zip(ct, st)])
+    np.testing.assert_allclose(turn, rz @ ry, atol=1e-15)  # B = Rz(psi) Ry(-theta)
     plain = forward_kinematics(params, parents)  # (3, J, 3)
     root = plain[:, :1]
     want = root + np.einsum("nab,njb->nja", turn, plain - root)

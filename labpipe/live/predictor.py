@@ -53,6 +53,7 @@ from labpipe.bundle import Bundle, check_skeleton
 from labpipe.errors import LabpipeError
 from labpipe.live.chain import ChainOrder, params_positions, pose_params
 from labpipe.live.score import KALMAN_MEASUREMENT_NOISE, KALMAN_PROCESS_NOISE, KALMAN_WINDOW
+from labpipe.protocols.liex import body_frames, canonical_reference
 from labpipe.skeleton import Skeleton
 
 __all__ = [
@@ -215,21 +216,6 @@ def _window_median(rows: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.partition(rows, (k - 1, k), axis=0)[k - 1 : k + 1].mean(axis=0)
 
 
-def _body_frames(psi: NDArray[np.float64], theta: NDArray[np.float64]) -> NDArray[np.float64]:
-    """:func:`labpipe.protocols.liex.body_frames` for a forecast's few poses, ``(...,) -> (..., 3, 3)`` (fewer NumPy calls)."""
-    cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
-    out = np.zeros(np.shape(psi) + (3, 3))
-    out[..., 0, 0] = cp * ct
-    out[..., 0, 1] = -sp
-    out[..., 0, 2] = -cp * st
-    out[..., 1, 0] = sp * ct
-    out[..., 1, 1] = cp
-    out[..., 1, 2] = -sp * st
-    out[..., 2, 0] = st
-    out[..., 2, 2] = ct
-    return out
-
-
 class _CanonicalCodec(_LiexCodec):
     """The ``liex_canonical`` features, one frame at a time (:mod:`labpipe.predict`).
 
@@ -320,7 +306,7 @@ class _CanonicalCodec(_LiexCodec):
         params = np.zeros((h, i, len(self.chain.parents), 6))
         params[:, :, 2:, 1:3] = feats[..., 2:].reshape(h, i, -1, 2)
         params[:, :, 1:, 3] = lengths[None, :, 1:]
-        frames = _body_frames(feats[..., 0] + self.ref_yaw()[None], feats[..., 1])  # (H, I, 3, 3)
+        frames = body_frames(feats[..., 0] + self.ref_yaw()[None], feats[..., 1])  # (H, I, 3, 3)
         # the body drawn with its first bone on +x, turned into the world by its heading frame
         return params_positions(params, self.chain, root_rotation=frames) + self.root[None, :, None, :]
 
@@ -379,8 +365,6 @@ class _SessionLieCodec:
 def _codec(bundle: Bundle, skeleton: Skeleton, n_ind: int, t_in: int, source: str):
     kind = bundle.features.get("kind")
     if kind == "liex_canonical":
-        from labpipe.protocols.liex import canonical_reference
-
         return _CanonicalCodec(bundle.features["species"], n_ind, skeleton.n_joints, t_in,
                                canonical_reference(bundle.features))
     if kind in ("liex_lie", "liex_transport"):

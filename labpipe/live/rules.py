@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, Union
 
 import numpy as np
@@ -84,6 +84,7 @@ MAX_PULSE_MS = 65535
 MAX_LEAD_MS = 32767
 
 __all__ = [
+    "at_lead_zero",
     "AllOf",
     "AngleCondition",
     "AnyOf",
@@ -526,6 +527,12 @@ def _bind_condition(cond: Condition, skeleton: Skeleton, rule: RuleSpec):
         kind = _AllLeaf if isinstance(cond, AllOf) else _AnyLeaf
         return kind(parts, any(p.needs_velocity for p in parts))
     raise TypeError(f"not a condition: {cond!r}")
+
+
+def at_lead_zero(rule: RuleSpec | BoundRule) -> RuleSpec:
+    """The rule evaluated on the pose just seen (lead 0): observed-pose triggering."""
+    spec = rule.spec if isinstance(rule, BoundRule) else rule
+    return replace(spec, lead_ms=0.0)
 
 
 def bind_rules(rules: Sequence[RuleSpec | BoundRule], skeleton: Skeleton,

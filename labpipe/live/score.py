@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -46,6 +46,7 @@ from labpipe.errors import LabpipeError
 from labpipe.live.rules import (
     BoundRule,
     RuleSpec,
+    at_lead_zero,
     bind_rules,
     evaluate_offline,
     fire_frames,
@@ -170,11 +171,6 @@ def score_firings(fire_frames: Sequence[int] | NDArray[np.int64], event_frames: 
     )
 
 
-def _at_lead_zero(rule: RuleSpec | BoundRule) -> RuleSpec:
-    spec = rule.spec if isinstance(rule, BoundRule) else rule
-    return replace(spec, lead_ms=0.0)
-
-
 def rule_events(rules: Sequence[RuleSpec | BoundRule], skeleton: Skeleton, observed: Array, fps: float, *,
                 individuals: Sequence[str] | None = None) -> dict[str, NDArray[np.int64]]:
     """The true events of each rule: onsets of its condition on the observed poses.
@@ -194,7 +190,7 @@ def rule_events(rules: Sequence[RuleSpec | BoundRule], skeleton: Skeleton, obser
     dict
         ``{rule name: event frames}``.
     """
-    bound = bind_rules([_at_lead_zero(r) for r in rules], skeleton, individuals)
+    bound = bind_rules([at_lead_zero(r) for r in rules], skeleton, individuals)
     obs = np.asarray(observed, dtype=np.float64)
     times = np.arange(obs.shape[0]) / fps
     out = {}
@@ -378,7 +374,7 @@ def compare_triggers(rules: Sequence[RuleSpec | BoundRule], skeleton: Skeleton, 
                 triggers.append((name, lead, evaluate_offline([rule], skeleton, fps, obs, fc, h)))
             if kf is not None:
                 triggers.append(("kalman", lead, evaluate_offline([rule], skeleton, fps, obs, *kf)))
-        observed_rule = bind_rules([_at_lead_zero(rule)], skeleton, individuals)
+        observed_rule = bind_rules([at_lead_zero(rule)], skeleton, individuals)
         triggers.append(("observed", 0.0, evaluate_offline(observed_rule, skeleton, fps, obs)))
         for name, trigger_lead, fires in triggers:
             score = score_firings(fires[rule.name], events[rule.name], fps, win, tol, duration_s=duration_s,

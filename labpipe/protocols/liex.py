@@ -557,15 +557,17 @@ def body_frames(psi: ArrayLike, theta: ArrayLike) -> NDArray[np.float64]:
     psi = np.asarray(psi, dtype=np.float64)
     theta = np.asarray(theta, dtype=np.float64)
     cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
-    zero = np.zeros_like(cp + ct)
-    return np.stack(
-        [
-            np.stack([cp * ct + zero, -sp + zero, -cp * st + zero], -1),
-            np.stack([sp * ct + zero, cp + zero, -sp * st + zero], -1),
-            np.stack([st + zero, zero, ct + zero], -1),
-        ],
-        -2,
-    )
+    # filled in place rather than stacked: a dozen NumPy calls, cheap enough for the live loop's few poses
+    out = np.zeros(np.broadcast_shapes(psi.shape, theta.shape) + (3, 3))
+    out[..., 0, 0] = cp * ct
+    out[..., 0, 1] = -sp
+    out[..., 0, 2] = -cp * st
+    out[..., 1, 0] = sp * ct
+    out[..., 1, 1] = cp
+    out[..., 1, 2] = -sp * st
+    out[..., 2, 0] = st
+    out[..., 2, 2] = ct
+    return out
 
 
 def canonical_frame_features(positions: ArrayLike) -> NDArray[np.float64]:
