@@ -97,7 +97,8 @@ class ForecastData:
     features: dict[str, Any]
     skeleton_toml: str
     notes: list[str] = field(default_factory=list)
-    #: per-dimension weights of the ``linearized`` loss, (D,), or None where it is not defined
+    #: per-dimension weights of the ``linearized`` loss, (D,), or None where it is not defined: for the Lie-X
+    #: features the length of chain a dim moves, for Human3.6M each body dim's variance (radians, not z-scores)
     loss_weights: np.ndarray | None = None
     #: ``window_transform(windows, t_in)``: makes windows (N, L, D) cut from ``train`` / ``validation``
     #: window-relative (their frame ``t_in - 1`` is the reference); None where sequences are model space already
@@ -212,6 +213,14 @@ def _h36m(exp: Experiment) -> ForecastData:
         raw_windows[action] = w
         test[action] = stats.normalize(w).astype(np.float32)
     skeleton = load_skeleton("h36m-32")
+    # The Euler metric is in radians, but the network works in z-scored dims, where a joint angle that barely
+    # moves (std 0.09 rad) counts 70 times more than one that moves a lot (std 0.74 rad). The ``linearized``
+    # loss weights each body dim by its variance, so that it is the squared error in radians, what the metric
+    # measures to first order; the root's dims (0-5, zeroed by the metric but fed back to the decoder) keep
+    # weight 1, and the body's weights average 1.
+    body = stats.dims_to_use >= 6
+    var = stats.std[stats.dims_to_use] ** 2
+    weights = np.where(body, var / var[body].mean(), 1.0).astype(np.float32)
 
     def evaluate(group: str, pred: np.ndarray, windows: np.ndarray) -> dict[str, np.ndarray]:
         truth = raw_windows[group][:, t_in:]
@@ -231,6 +240,7 @@ def _h36m(exp: Experiment) -> ForecastData:
         evaluate=evaluate,
         features={"kind": "h36m_expmap", "norm": stats.to_dict()},
         skeleton_toml=skeleton.to_toml(),
+        loss_weights=weights,
     )
 
 

@@ -28,7 +28,7 @@ Schema (documented with examples in ``docs/experiments.md``)::
     # further keys are the model's own parameters (hidden_size, ...)
 
     [training]
-    loss = "l2"                # l2 | l1 | linearized (l2 weighted by the chain each dim moves; liex)
+    loss = "l2"                # l2 | l1 | linearized (l2 weighted by the chain each dim moves, liex; in radians, h36m)
                                # | position (mean joint distance after FK; liex canonical features)
     lr = 0.001
     batch_size = 16

@@ -49,3 +49,43 @@ kind = "zero_velocity"
     for action, row in PAPER_ZERO_VELOCITY.items():
         ours = np.round([results[action]["euler"][k] for k in FRAMES[: len(row)]], 2)
         np.testing.assert_array_equal(ours, row, err_msg=action)
+
+
+def test_h36m_linearized_loss_is_the_error_in_radians(tmp_path: Path):
+    """On Human3.6M the ``linearized`` loss weights each body dim by its variance: z-scored errors become radians."""
+    import torch
+
+    from labpipe.datasets import build_data
+    from labpipe.experiment import load_experiment
+    from labpipe.protocols import h36m as P
+    from labpipe.train import _loss
+
+    root = shared_file("h36m/S5/greeting_1.txt.gz").parents[1]
+    exp = tmp_path / "h36m_lin.toml"
+    exp.write_text(f"""
+[experiment]
+name = "h36m_lin"
+[data]
+protocol = "h36m"
+root = "{root}"
+actions = ["walking"]
+test_actions = ["walking"]
+[model]
+kind = "hmr"
+[training]
+loss = "linearized"
+""")
+    data = build_data(load_experiment(exp))
+    stats = P.NormStats.from_dict(data.features["norm"])
+    w = data.loss_weights
+    body = stats.dims_to_use >= 6
+    assert w.shape == (data.input_size,)
+    np.testing.assert_array_equal(w[~body], 1.0)  # the root's dims stay z-scored
+    assert abs(float(w[body].mean()) - 1.0) < 1e-5
+    # an error of 0.1 rad on every body dim costs the same in the loss, whatever the dim's spread
+    std = stats.std[stats.dims_to_use]
+    err = np.where(body, 0.1 / std, 0.0).astype(np.float32)  # z-scored
+    target = torch.zeros(1, 1, data.input_size)
+    per_dim = [float(_loss("linearized", torch.from_numpy(np.where(np.arange(len(err)) == d, err, 0))[None, None],
+                           target, torch.from_numpy(w))) for d in np.flatnonzero(body)]
+    np.testing.assert_allclose(per_dim, per_dim[0], rtol=1e-4)
