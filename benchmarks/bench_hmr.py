@@ -26,7 +26,7 @@ import torch
 
 from labpipe.bundle import load_bundle
 from labpipe.datasets import build_data
-from labpipe.evaluate import evaluate_model, format_table
+from labpipe.evaluate import evaluate_model, format_table, horizon_frames
 from labpipe.experiment import load_experiment
 from labpipe.models import build_model
 from labpipe.runner import run_experiment
@@ -221,7 +221,42 @@ def _reference_metric_probe(exp, species: str) -> dict[str, dict[str, list[float
     return out
 
 
-H36M_EXPERIMENTS = ("h36m_hmr", "h36m_hmr_zero_ema", "h36m_hmr_zero_ema_seed2")  # one model on all 15 actions each
+#: one model on all 15 actions each, two seeds per design; the first present is the one the '(paper)' rows sit under
+H36M_EXPERIMENTS = ("h36m_hmr_radians", "h36m_hmr_radians_seed2", "h36m_hmr_zero_ema", "h36m_hmr_zero_ema_seed2",
+                    "h36m_hmr")
+
+
+def _h36m_verdicts(results: dict, zv: dict, fps: float) -> str:
+    """Per model: the mean Euler error of every action, and where it is not better than the bar.
+
+    The bar of the issue: on Greeting, Posing and Walking Dog the mean over the eight horizons at most the
+    paper's HMR and no horizon worse than zero-velocity (compared as the tables print them, to two decimals);
+    on Walking, Eating and Smoking every 80-400 ms figure at most Res-GRU's published one.
+    """
+    cols = [k for _, k in horizon_frames(fps)]
+    actions = list(zv)
+    lines = ["| model | " + " | ".join(actions) + " | short of the bar |", "|---" * (len(actions) + 2) + "|"]
+    for name, res in results.items():
+        cells, misses = [], []
+        for a in actions:
+            ours = np.round([res[a]["euler"][k] for k in cols], 2)
+            mean = float(np.mean([res[a]["euler"][k] for k in cols]))
+            cells.append(f"{mean:.3f}")
+            if a in PAPER_TABLE1_HMR:
+                if round(mean, 3) > round(float(np.mean(PAPER_TABLE1_HMR[a])), 3):
+                    misses.append(f"{a} mean")
+                base = np.round([zv[a]["euler"][k] for k in cols], 2)
+                misses += [f"{a} {ms} ms vs zero-velocity" for (ms, _), o, b in zip(horizon_frames(fps), ours, base)
+                           if o > b]
+            elif a in RES_GRU_PUBLISHED:
+                misses += [f"{a} {ms} ms vs Res-GRU" for (ms, _), o, b in zip(horizon_frames(fps), ours,
+                                                                            RES_GRU_PUBLISHED[a]) if o > b]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {'; '.join(misses) or 'none'} |")
+    paper = [f"{np.mean(PAPER_TABLE1_HMR[a]):.3f}" if a in PAPER_TABLE1_HMR else "–" for a in actions]
+    lines.append("| HMR paper | " + " | ".join(paper) + " | |")
+    zero = [f"{np.mean([zv[a]['euler'][k] for k in cols]):.3f}" for a in actions]
+    lines.append("| zero-velocity | " + " | ".join(zero) + " | |")
+    return "\n".join(lines)
 
 
 def h36m() -> str:
@@ -254,6 +289,8 @@ def h36m() -> str:
         "of those subjects; test on S5's SRNN windows. The '(paper)' rows are the HMR paper's HMR row for "
         "Greeting, Posing and Walking Dog, and Res-GRU's published 80-400 ms figures for Walking, Eating and "
         "Smoking.", "", *notes, "",
+        "**mean Euler-angle error over the eight horizons, per action, and where each model misses the bar**", "",
+        _h36m_verdicts(results, zv, data.fps), "",
         format_table(rows, data.fps, "euler", title="mean Euler-angle error (Martinez protocol)", paper=paper), "",
         format_table(rows, data.fps, "mpjpe_mm", title="mean per-joint position error, body-centred (mm)"),
     ])
