@@ -40,7 +40,7 @@ Schema (documented with examples in ``docs/experiments.md``)::
     weight_decay = 0.0         # decoupled weight decay (AdamW); 0 is plain Adam
     augment_mirror = false     # mirror half of each batch left-right (liex canonical features)
     augment_speed = []         # [low, high]: play each training window at a random speed (log-uniform)
-    horizon_weighting = "none" # none | zero_velocity (position loss: each frame relative to zero-velocity's error)
+    horizon_weighting = "none" # none | zero_velocity (each frame's loss relative to zero-velocity's there)
     ema = 0.0                  # > 0: validate and keep an exponential moving average of the weights (decay per step)
 
 Validation windows always come from the training subjects (held-out

@@ -17,10 +17,12 @@ The loop (``train``):
 * ``loss = "position"`` is the mean per-joint Euclidean distance of the
   forward kinematics of prediction and truth (``ForecastData.positions_torch``,
   in units of the mean bone length), so the training loss and the early
-  stopping both measure what the benchmark measures; ``horizon_weighting =
-  "zero_velocity"`` divides each predicted frame's error by zero-velocity's
-  on the training data (:func:`zero_velocity_frame_weights`), so that every
-  horizon counts alike, as in the benchmark's columns;
+  stopping both measure what the benchmark measures; ``loss =
+  "linearized"`` weights each dim by the protocol's ``loss_weights``;
+* ``horizon_weighting = "zero_velocity"`` divides each predicted frame's
+  loss by zero-velocity's on the training data
+  (:func:`zero_velocity_frame_weights`), so that every horizon counts
+  alike, as in the benchmark's columns;
 * ``ema = 0.999`` (0: off) keeps an exponential moving average of the
   weights, updated after every step; the average is what is validated and
   kept (less variance than the last step's weights on small data);
@@ -134,25 +136,34 @@ def sample_windows_rescaled(
     return out
 
 
-def _loss(kind: str, pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None,
-          positions: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+def _loss(kind: str, pred: torch.Tensor, target: torch.Tensor, dim_weights: torch.Tensor | None = None,
+          positions: Callable[[torch.Tensor], torch.Tensor] | None = None,
+          frame_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """The training loss of predictions (B, T, D) against the truth.
+
+    ``dim_weights`` (D,) weight the ``linearized`` loss's dims; ``frame_weights``
+    (>= T,), mean 1 over the trained frames, weight each predicted frame
+    (``horizon_weighting``); both are ignored by the losses they do not apply to.
+    """
     if kind == "position":
         if positions is None:
             raise LabpipeError("loss 'position' needs a differentiable decoder to positions, which these features lack "
                                "(the Lie-X 'canonical' features have one)")
         d = positions(pred) - positions(target)  # (B, T, J, 3)
         per_frame = torch.sqrt((d * d).sum(-1) + 1e-8).mean(dim=(0, 2))  # (T,)
-        if weights is not None:  # per-frame weights (horizon_weighting), mean 1
-            per_frame = per_frame * weights[: len(per_frame)]
-        return per_frame.mean()
-    diff = pred - target
-    if kind == "l1":
-        return diff.abs().mean()
-    if kind == "linearized":
-        if weights is None:
-            raise LabpipeError("loss 'linearized' needs per-dimension weights, which this protocol does not define")
-        return (weights * diff * diff).mean()
-    return (diff * diff).mean()
+    else:
+        diff = pred - target
+        if kind == "l1":
+            per_frame = diff.abs().mean(dim=(0, 2))
+        elif kind == "linearized":
+            if dim_weights is None:
+                raise LabpipeError("loss 'linearized' needs per-dimension weights, which this protocol does not define")
+            per_frame = (dim_weights * diff * diff).mean(dim=(0, 2))
+        else:
+            per_frame = (diff * diff).mean(dim=(0, 2))
+    if frame_weights is not None:
+        per_frame = per_frame * frame_weights[: len(per_frame)]
+    return per_frame.mean()
 
 
 def train(
@@ -182,15 +193,14 @@ def train(
     prepare = data.window_transform or (lambda w, _t: w)
     val_np = prepare(sample_windows(val_seqs, t_in + t_out, cfg.validation_windows, val_rng), t_in)
     val_windows = torch.from_numpy(np.ascontiguousarray(val_np, dtype=np.float32)).to(dev)
-    loss_w = None if data.loss_weights is None else torch.as_tensor(data.loss_weights, device=dev)
+    dim_w = None if data.loss_weights is None else torch.as_tensor(data.loss_weights, device=dev)
+    frame_w = None
     to_pos = data.positions_torch
     if cfg.augment_mirror and data.mirror_signs is None:
         raise LabpipeError("augment_mirror needs mirror signs, which these features do not define")
     mirror = None if not cfg.augment_mirror else torch.as_tensor(data.mirror_signs, dtype=torch.float32, device=dev)
     if cfg.horizon_weighting == "zero_velocity":
-        if cfg.loss != "position":
-            raise LabpipeError("horizon_weighting 'zero_velocity' weights the position loss; set loss = 'position'")
-        loss_w = zero_velocity_frame_weights(data, t_in, t_out, exp.seed + 2).to(dev)
+        frame_w = zero_velocity_frame_weights(data, t_in, t_out, exp.seed + 2, cfg.loss, dim_w).to(dev)
     opt = (torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay) if cfg.weight_decay > 0
            else torch.optim.Adam(model.parameters(), lr=cfg.lr))
     ema = None  # exponential moving average of the weights: what is validated and kept when cfg.ema > 0
@@ -234,7 +244,7 @@ def train(
                 flip = torch.from_numpy(rng.random(cfg.batch_size) < 0.5).to(dev)
                 batch = torch.where(flip[:, None, None], batch * mirror, batch)
             pred = model(batch[:, :t_in], t_out)
-            loss = _loss(cfg.loss, pred, batch[:, t_in:], loss_w, to_pos)
+            loss = _loss(cfg.loss, pred, batch[:, t_in:], dim_w, to_pos, frame_w)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
@@ -248,7 +258,7 @@ def train(
             if progress is not None:
                 progress(epoch, it + 1, cfg.iterations_per_epoch, running, curve[-1]["validation"] if curve else None)
         scored = ema if ema is not None else model
-        val = validation_loss(scored, val_windows, t_in, cfg.loss, weights=loss_w, positions=to_pos)
+        val = validation_loss(scored, val_windows, t_in, cfg.loss, dim_w, to_pos, frame_w)
         curve.append({"epoch": epoch, "train": running, "validation": val})
         if val < best:
             best, best_epoch = val, epoch
@@ -264,42 +274,51 @@ def train(
 
 
 @torch.no_grad()
-def zero_velocity_frame_weights(data: ForecastData, t_in: int, t_out: int, seed: int, count: int = 1024) -> torch.Tensor:
+def zero_velocity_frame_weights(data: ForecastData, t_in: int, t_out: int, seed: int, loss: str = "position",
+                                dim_weights: torch.Tensor | None = None, count: int = 1024) -> torch.Tensor:
     """Per-frame weights that score every predicted frame relative to zero-velocity, (t_out,), mean 1.
 
     ``w_h`` is proportional to ``1 / e_h``, where ``e_h`` is zero-velocity's
-    mean per-joint distance at frame ``h`` over ``count`` windows of the
-    *training* sequences (drawn with their own generator, so the training
-    draws do not change). The weighted position loss is then about the
-    mean over frames of the model's error as a fraction of zero-velocity's,
-    so frame 1 counts as much as frame 25 although its errors are some ten
-    times smaller.
+    loss at frame ``h`` (``loss``, with the ``linearized`` loss's
+    ``dim_weights``) over ``count`` windows of the *training* sequences
+    (drawn with their own generator, so the training draws do not change).
+    The weighted loss is then about the mean over frames of the model's
+    loss as a fraction of zero-velocity's, so that frame 1 counts as much
+    as frame 25 although its errors are some ten times smaller (a hundred
+    times, squared).
     """
-    if data.positions_torch is None:
-        raise LabpipeError("horizon weighting needs a differentiable decoder to positions")
     rng = np.random.default_rng(seed)
     w = sample_windows(data.train, t_in + t_out, count, rng)
     if data.window_transform is not None:
         w = data.window_transform(w, t_in)
     w = torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32))
-    truth = data.positions_torch(w[:, t_in:])
-    held = data.positions_torch(w[:, t_in - 1 : t_in]).expand_as(truth)
-    e = torch.sqrt(((truth - held) ** 2).sum(-1)).mean(dim=(0, 2)).clamp_min(1e-6)  # (t_out,)
+    truth = w[:, t_in:]
+    held = w[:, t_in - 1 : t_in].expand_as(truth)
+    if loss == "position":
+        if data.positions_torch is None:
+            raise LabpipeError("horizon weighting of the position loss needs a differentiable decoder to positions")
+        d = data.positions_torch(truth) - data.positions_torch(held)
+        e = torch.sqrt((d * d).sum(-1)).mean(dim=(0, 2)).clamp_min(1e-6)  # (t_out,)
+    else:  # the loss itself, frame by frame
+        e = torch.stack([_loss(loss, held[:, h : h + 1], truth[:, h : h + 1], dim_weights)
+                         for h in range(t_out)]).clamp_min(1e-12)
     weights = 1.0 / e
     return weights / weights.mean()
 
 
 @torch.no_grad()
-def validation_loss(model: torch.nn.Module, windows: torch.Tensor, t_in: int, loss: str, batch: int = 256,
-                    weights: torch.Tensor | None = None,
-                    positions: Callable[[torch.Tensor], torch.Tensor] | None = None) -> float:
-    """Mean loss of ``model`` on fixed windows (eval mode, no dropout)."""
+def validation_loss(model: torch.nn.Module, windows: torch.Tensor, t_in: int, loss: str,
+                    dim_weights: torch.Tensor | None = None,
+                    positions: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                    frame_weights: torch.Tensor | None = None, batch: int = 256) -> float:
+    """Mean loss of ``model`` on fixed windows (eval mode, no dropout), weighted as in training."""
     model.eval()
     t_out = windows.shape[1] - t_in
     total = 0.0
     for lo in range(0, len(windows), batch):
         w = windows[lo : lo + batch]
-        total += float(_loss(loss, model(w[:, :t_in], t_out), w[:, t_in:], weights, positions)) * len(w)
+        total += float(_loss(loss, model(w[:, :t_in], t_out), w[:, t_in:], dim_weights, positions,
+                             frame_weights)) * len(w)
     return total / len(windows)
 
 
