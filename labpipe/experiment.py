@@ -31,6 +31,7 @@ Schema (documented with examples in ``docs/experiments.md``)::
     loss = "l2"                # l2 | l1 | linearized (l2 weighted by the chain each dim moves, liex; in radians, h36m)
                                # | position (mean joint distance after FK; liex canonical features)
     lr = 0.001
+    lr_decay = 1.0             # the learning rate is lr * lr_decay ** epoch (1: constant, as the reference)
     batch_size = 16
     iterations_per_epoch = 500
     validation_windows = 256
@@ -72,6 +73,7 @@ class Windows:
 class Training:
     loss: str = "l2"
     lr: float = 1e-3
+    lr_decay: float = 1.0
     batch_size: int = 16
     iterations_per_epoch: int = 500
     validation_windows: int = 256
@@ -172,6 +174,8 @@ def _parse(raw: dict[str, Any], path: Path) -> Experiment:
     if sp and (len(sp) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in sp)
                or sp[0] > sp[1]):
         raise InputError(path, f"[training] augment_speed must be [low, high] with 0 < low <= high, found {sp!r}")
+    if not (isinstance(training.lr_decay, (int, float)) and 0.0 < training.lr_decay <= 1.0):
+        raise InputError(path, f"[training] lr_decay must be in (0, 1], found {training.lr_decay!r}")
     if not 0.0 <= training.ema < 1.0:
         raise InputError(path, f"[training] ema must be in [0, 1), found {training.ema!r}")
     if training.horizon_weighting not in ("none", "zero_velocity"):

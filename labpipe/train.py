@@ -23,6 +23,8 @@ The loop (``train``):
   loss by zero-velocity's on the training data
   (:func:`zero_velocity_frame_weights`), so that every horizon counts
   alike, as in the benchmark's columns;
+* ``lr_decay = 0.95`` (1: off) multiplies Adam's learning rate by 0.95 every
+  epoch;
 * ``ema = 0.999`` (0: off) keeps an exponential moving average of the
   weights, updated after every step; the average is what is validated and
   kept (less variance than the last step's weights on small data);
@@ -232,6 +234,8 @@ def train(
         if epoch - best_epoch > cfg.patience and best_epoch >= 0:
             break
         model.train()
+        for group in opt.param_groups:  # a function of the epoch alone, so a resumed run follows the same schedule
+            group["lr"] = cfg.lr * cfg.lr_decay ** epoch
         running = 0.0
         for it in range(cfg.iterations_per_epoch):
             if cfg.augment_speed:

@@ -51,6 +51,7 @@ def test_parse_and_resolve(tmp_path: Path):
         (("max_epochs = 2", "max_epoch = 2"), "unknown keys: max_epoch"),
         (("input = 20", "input = 1"), "input must be >= 2"),
         (("seed = 3", "seed = 1.5"), "seed must be an integer"),
+        (("max_epochs = 2", "max_epochs = 2\nlr_decay = 1.5"), r"lr_decay must be in \(0, 1\]"),
     ],
 )
 def test_errors_name_the_problem(tmp_path: Path, edit, needle):

@@ -43,7 +43,7 @@ def data_root(tmp_path_factory) -> Path:
     return root
 
 
-def experiment(tmp_path: Path, root: Path, epochs: int = 2, kind: str = "hmr") -> Path:
+def experiment(tmp_path: Path, root: Path, epochs: int = 2, kind: str = "hmr", training: str = "") -> Path:
     p = tmp_path / f"exp_{kind}_{epochs}.toml"
     p.write_text(f"""
 [experiment]
@@ -67,6 +67,7 @@ batch_size = 4
 iterations_per_epoch = 6
 validation_windows = 8
 max_epochs = {epochs}
+{training}
 """)
     return p
 
@@ -87,6 +88,19 @@ def test_resume_gives_the_uninterrupted_result(tmp_path: Path, data_root: Path):
     resumed = run_experiment(load_experiment(experiment(tmp_path, data_root, epochs=3)), tmp_path / "r", resume=True)
     assert [c["epoch"] for c in resumed.training.curve] == [0, 1, 2]
     assert resumed.results == straight.results
+
+
+def test_lr_decay_follows_the_epoch_also_on_resume(tmp_path: Path, data_root: Path):
+    decay = "lr_decay = 0.5"
+    straight = run_experiment(load_experiment(experiment(tmp_path, data_root, 3, training=decay)), tmp_path / "s")
+    state = torch.load(tmp_path / "s" / "checkpoint.pt", weights_only=True)
+    assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(1e-3 * 0.5**2)  # epoch 2's rate
+    run_experiment(load_experiment(experiment(tmp_path, data_root, 1, training=decay)), tmp_path / "r")
+    resumed = run_experiment(load_experiment(experiment(tmp_path, data_root, 3, training=decay)), tmp_path / "r",
+                             resume=True)
+    assert resumed.results == straight.results
+    plain = run_experiment(load_experiment(experiment(tmp_path, data_root, 3)), tmp_path / "p")
+    assert plain.results != straight.results
 
 
 def test_bundle_predicts_a_session(tmp_path: Path, data_root: Path):
