@@ -221,10 +221,13 @@ def _reference_metric_probe(exp, species: str) -> dict[str, dict[str, list[float
     return out
 
 
-#: one model on all 15 actions each, two seeds per design; the first present is the one the '(paper)' rows sit under
-H36M_EXPERIMENTS = ("h36m_hmr_radians", "h36m_hmr_radians_seed2", "h36m_hmr_zero_ema", "h36m_hmr_zero_ema_seed2",
-                    "h36m_hmr")
-
+#: one model on all 15 actions each; a design and its second seed side by side, in the order they were tried (last first)
+H36M_EXPERIMENTS = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg", "h36m_hmr_radians_reg_seed2",
+                    "h36m_hmr_radians_decay", "h36m_hmr_radians_hw", "h36m_hmr_radians", "h36m_hmr_radians_seed2",
+                    "h36m_hmr_zero_ema", "h36m_hmr_zero_ema_seed2", "h36m_hmr")
+#: the design whose rows are printed in full, with its second seed: the lowest validation loss among the seed-1 runs
+#: that share one validation loss (radians, no horizon weighting: h36m_hmr_radians, _decay, _reg, _reg_h200)
+H36M_CHOSEN = ("h36m_hmr_radians_reg", "h36m_hmr_radians_reg_seed2")
 
 def _h36m_verdicts(results: dict, zv: dict, fps: float) -> str:
     """Per model: the mean Euler error of every action, and where it is not better than the bar.
@@ -260,7 +263,7 @@ def _h36m_verdicts(results: dict, zv: dict, fps: float) -> str:
 
 
 def h36m() -> str:
-    """Every all-actions Human3.6M bundle in runs/ beside zero-velocity and the published rows."""
+    """Every all-actions Human3.6M bundle in runs/: a summary of each, the chosen design in full."""
     present = [n for n in H36M_EXPERIMENTS if (RUNS / n / "model.json").exists()]
     if not present:
         return ("No bundle in runs/; train one with `labpipe train benchmarks/experiments/h36m_hmr.toml "
@@ -272,25 +275,34 @@ def h36m() -> str:
     for name in present:
         bundle = load_bundle(RUNS / name)
         results[name] = evaluate_model(bundle.build(), data, 50, 100)
-        m = bundle.metrics
-        notes.append(f"- `{name}`: `labpipe train benchmarks/experiments/{name}.toml -o runs/{name}`; "
-                     f"{len(bundle.curve)} epochs of 500 batches of 16, best epoch {m.get('best_epoch', -1) + 1}, "
+        m, trained = bundle.metrics, load_experiment(EXPERIMENTS / f"{name}.toml")
+        notes.append(f"- `{name}`: `labpipe train benchmarks/experiments/{name}.toml -o runs/{name}`; hidden "
+                     f"{bundle.model_config.get('hidden_size')}, {len(bundle.curve)} epochs of 500 batches of 16, "
+                     f"best epoch {m.get('best_epoch', -1) + 1}{_best_validation(bundle, trained)}, "
                      f"{m.get('train_wall_s', 0) / 60:.0f} min.")
+    shown = [n for n in H36M_CHOSEN if n in results] or present[:1]
     rows = {}
     for action in zv:
-        for name in present:
+        for name in shown:
             rows[f"{action} {name}"] = results[name][action]
         rows[f"{action} zero-velocity"] = zv[action]
-    paper = {f"{a} {present[0]}": v for a, v in PAPER_TABLE1_HMR.items()}
-    paper.update({f"{a} {present[0]}": v for a, v in RES_GRU_PUBLISHED.items()})
+    paper = {f"{a} {shown[0]}": v for a, v in PAPER_TABLE1_HMR.items()}
+    paper.update({f"{a} {shown[0]}": v for a, v in RES_GRU_PUBLISHED.items()})
     return "\n".join([
         header(), "",
         "One model per experiment on all 15 actions of S1, S6, S7, S8, S9, S11; validation from held-out blocks "
-        "of those subjects; test on S5's SRNN windows. The '(paper)' rows are the HMR paper's HMR row for "
-        "Greeting, Posing and Walking Dog, and Res-GRU's published 80-400 ms figures for Walking, Eating and "
-        "Smoking.", "", *notes, "",
+        "of those subjects; test on S5's SRNN windows (8 per action). Every design tried is listed, most recent "
+        "first; each one's test rows were seen when it finished, so the order of the designs was informed by them. "
+        "The full tables show the design with the lowest validation loss among the seed-1 runs that share one "
+        "validation loss (the radians designs without horizon weighting), and its second seed.", "",
+        *notes, "",
         "**mean Euler-angle error over the eight horizons, per action, and where each model misses the bar**", "",
+        "The bar (the HMR issue): on Greeting, Posing and Walking Dog the mean at most the HMR paper's and no "
+        "horizon worse than zero-velocity, as the tables print them (two decimals); on Walking, Eating and "
+        "Smoking, 80-400 ms at most Res-GRU's published errors.", "",
         _h36m_verdicts(results, zv, data.fps), "",
+        "The '(paper)' rows below are the HMR paper's HMR row for Greeting, Posing and Walking Dog, and Res-GRU's "
+        "published 80-400 ms figures for Walking, Eating and Smoking.", "",
         format_table(rows, data.fps, "euler", title="mean Euler-angle error (Martinez protocol)", paper=paper), "",
         format_table(rows, data.fps, "mpjpe_mm", title="mean per-joint position error, body-centred (mm)"),
     ])
