@@ -138,31 +138,34 @@ def sample_windows_rescaled(
     return out
 
 
-def _loss(kind: str, pred: torch.Tensor, target: torch.Tensor, dim_weights: torch.Tensor | None = None,
-          positions: Callable[[torch.Tensor], torch.Tensor] | None = None,
-          frame_weights: torch.Tensor | None = None) -> torch.Tensor:
-    """The training loss of predictions (B, T, D) against the truth.
+def _per_frame_loss(kind: str, pred: torch.Tensor, target: torch.Tensor, dim_weights: torch.Tensor | None = None,
+                    positions: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+    """The loss of predictions (B, T, D) against the truth at every predicted frame, (T,).
 
-    ``dim_weights`` (D,) weight the ``linearized`` loss's dims; ``frame_weights``
-    (>= T,), mean 1 over the trained frames, weight each predicted frame
-    (``horizon_weighting``); both are ignored by the losses they do not apply to.
+    ``dim_weights`` (D,) weight the ``linearized`` loss's dims and are ignored by the other losses.
     """
     if kind == "position":
         if positions is None:
             raise LabpipeError("loss 'position' needs a differentiable decoder to positions, which these features lack "
                                "(the Lie-X 'canonical' features have one)")
         d = positions(pred) - positions(target)  # (B, T, J, 3)
-        per_frame = torch.sqrt((d * d).sum(-1) + 1e-8).mean(dim=(0, 2))  # (T,)
-    else:
-        diff = pred - target
-        if kind == "l1":
-            per_frame = diff.abs().mean(dim=(0, 2))
-        elif kind == "linearized":
-            if dim_weights is None:
-                raise LabpipeError("loss 'linearized' needs per-dimension weights, which this protocol does not define")
-            per_frame = (dim_weights * diff * diff).mean(dim=(0, 2))
-        else:
-            per_frame = (diff * diff).mean(dim=(0, 2))
+        return torch.sqrt((d * d).sum(-1) + 1e-8).mean(dim=(0, 2))
+    diff = pred - target
+    if kind == "l1":
+        return diff.abs().mean(dim=(0, 2))
+    if kind == "linearized":
+        if dim_weights is None:
+            raise LabpipeError("loss 'linearized' needs per-dimension weights, which this protocol does not define")
+        return (dim_weights * diff * diff).mean(dim=(0, 2))
+    return (diff * diff).mean(dim=(0, 2))
+
+
+def _loss(kind: str, pred: torch.Tensor, target: torch.Tensor, dim_weights: torch.Tensor | None = None,
+          positions: Callable[[torch.Tensor], torch.Tensor] | None = None,
+          frame_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """The training loss: :func:`_per_frame_loss` averaged over frames, each weighted by ``frame_weights``
+    (>= T,), mean 1 over the trained frames (``horizon_weighting``), where given."""
+    per_frame = _per_frame_loss(kind, pred, target, dim_weights, positions)
     if frame_weights is not None:
         per_frame = per_frame * frame_weights[: len(per_frame)]
     return per_frame.mean()
@@ -303,9 +306,8 @@ def zero_velocity_frame_weights(data: ForecastData, t_in: int, t_out: int, seed:
             raise LabpipeError("horizon weighting of the position loss needs a differentiable decoder to positions")
         d = data.positions_torch(truth) - data.positions_torch(held)
         e = torch.sqrt((d * d).sum(-1)).mean(dim=(0, 2)).clamp_min(1e-6)  # (t_out,)
-    else:  # the loss itself, frame by frame
-        e = torch.stack([_loss(loss, held[:, h : h + 1], truth[:, h : h + 1], dim_weights)
-                         for h in range(t_out)]).clamp_min(1e-12)
+    else:
+        e = _per_frame_loss(loss, held, truth, dim_weights).clamp_min(1e-12)
     weights = 1.0 / e
     return weights / weights.mean()
 
