@@ -5,6 +5,7 @@ Rewrites the ``hmr-*`` sections of ``docs/benchmarks.md``. From the repository r
     python benchmarks/bench_hmr.py speed       # forward latency at batch 1, training throughput
     python benchmarks/bench_hmr.py protocol    # zero-velocity rows of Table 1 through the harness
     python benchmarks/bench_hmr.py animals     # fish and mouse: HMR vs zero-velocity, constant velocity, Kalman
+    python benchmarks/bench_hmr.py seeds       # the reported fish and mouse models trained with four seeds
     python benchmarks/bench_hmr.py longterm    # 50 s of walking from a 2 s seed, every runs/h36m_* bundle
     python benchmarks/bench_hmr.py all
 
@@ -58,6 +59,8 @@ RES_GRU_PUBLISHED = {  # Martinez et al.'s Res-GRU, 80-400 ms, as the HMR issue 
 #: the model each species' Table 2 rows are reported for, chosen by its validation loss among the
 #: heading-canonical designs (all trained on the same training blocks, validated on the same held-out blocks)
 CHOSEN = {"fish": "fish_hmr_canonical", "mouse": "mouse_hmr_canonical_small_ema"}
+#: seeds of the reported animal models: the experiment's own first, then three more (bundles runs/<name>_seed<k>)
+ANIMAL_SEEDS = (123456789, 987654321, 11, 12)
 PAPER_TABLE2_HMR = {
     "fish": [0.40, 0.48, 0.44, 0.28, 0.13, 0.12, 0.13, 0.11],
     "mouse": [0.39, 0.44, 0.56, 0.63, 0.69, 0.68, 0.67, 0.70],
@@ -192,6 +195,55 @@ def animals(train_missing: bool) -> str:
         "that is better in positions can therefore be much worse on this metric, as the canonical rows are."
     )
     return "\n".join(parts)
+
+
+def seeds(train_missing: bool) -> str:
+    """The reported fish and mouse models trained with every seed of ANIMAL_SEEDS, beside the baselines."""
+    parts = [header(), "",
+             "Each reported model's experiment trained again with other seeds, everything else the same (the "
+             "training draws, the dropout masks and the validation windows follow the seed). Baselines as in the "
+             "Table 2 section: zero-velocity, constant velocity and Kalman, in the reference's vector and in the "
+             "canonical features.", ""]
+    for species in ("mouse", "fish"):
+        name = CHOSEN[species]
+        path = EXPERIMENTS / f"{name}.toml"
+        first = load_experiment(path)
+        data = build_data(first)
+        base = load_experiment(EXPERIMENTS / f"{species}_hmr.toml")
+        base_data = build_data(base)
+        t_out = first.windows.test_output
+        baselines = {}
+        for kind in ("zero_velocity", "constant_velocity", "kalman"):
+            baselines[kind] = evaluate_model(build_model(kind, input_size=base_data.input_size), base_data, 50, t_out)
+            if kind != "zero_velocity":  # the same extrapolator in the canonical features
+                model = build_model(kind, input_size=data.input_size)
+                baselines[f"{kind} (canonical)"] = evaluate_model(model, data, 50, t_out)
+        rows = {}
+        for k, seed in enumerate(ANIMAL_SEEDS, start=1):
+            folder = RUNS / (name if k == 1 else f"{name}_seed{k}")
+            if not (folder / "model.json").exists():
+                if not train_missing:
+                    continue
+                run_experiment(load_experiment(path, {"experiment.seed": seed}), folder, data=data)
+            rows[f"seed {seed}"] = evaluate_model(load_bundle(folder).build(), data, 50, t_out)[species]
+        if not rows:
+            continue
+        cols = horizon_frames(data.fps, available=len(next(iter(rows.values()))["mpjpe"]))
+        best = {ms: min(round(b[species]["mpjpe"][k], 2) for b in baselines.values()) for ms, k in cols}
+        verdicts = []
+        for label, r in rows.items():
+            misses = [f"{ms} ms ({r['mpjpe'][k]:.2f} against {best[ms]:.2f})" for ms, k in cols
+                      if round(r["mpjpe"][k], 2) >= best[ms]]
+            verdicts.append(f"- {label}: " + (f"not below the best baseline at {', '.join(misses)}" if misses
+                                              else "below every baseline at every horizon"))
+        table = dict(rows) | {b: v[species] for b, v in baselines.items()}
+        more = "; ".join(f"`labpipe train {path.relative_to(REPO)} --set experiment.seed={s} -o runs/{name}_seed{k}`"
+                         for k, s in enumerate(ANIMAL_SEEDS, 1) if k > 1)
+        units = "mm" if species == "mouse" else "au"
+        parts += [f"### {species}: `{name}`", "", f"Other seeds: {more}.", "",
+                  format_table(table, data.fps, "mpjpe", title=f"mean per-joint position error ({units})"), "",
+                  "Against the best baseline at each horizon:", "", *verdicts, ""]
+    return "\n".join(parts).rstrip()
 
 
 def _best_validation(bundle, exp) -> str:
@@ -368,16 +420,17 @@ def longterm() -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("part", choices=["speed", "protocol", "animals", "h36m", "longterm", "all"])
-    ap.add_argument("--no-train", action="store_true", help="animals: only evaluate existing bundles")
+    ap.add_argument("part", choices=["speed", "protocol", "animals", "seeds", "h36m", "longterm", "all"])
+    ap.add_argument("--no-train", action="store_true", help="animals, seeds: only evaluate existing bundles")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
-    todo = ["speed", "protocol", "animals", "h36m", "longterm"] if args.part == "all" else [args.part]
+    todo = ["speed", "protocol", "animals", "seeds", "h36m", "longterm"] if args.part == "all" else [args.part]
     titles = {"speed": "HMR: model speed", "protocol": "HMR: the Human3.6M protocol (zero-velocity proof)",
-              "animals": "HMR: fish and mouse forecasts (Table 2)", "longterm": "HMR: long-term walking (50 s)", "h36m": "HMR: Human3.6M (Table 1)"}
+              "animals": "HMR: fish and mouse forecasts (Table 2)", "seeds": "HMR: fish and mouse, seed spread",
+              "longterm": "HMR: long-term walking (50 s)", "h36m": "HMR: Human3.6M (Table 1)"}
     for part in todo:
         text = {"speed": speed, "protocol": protocol, "animals": lambda: animals(not args.no_train),
-                "longterm": longterm, "h36m": h36m}[part]()
+                "seeds": lambda: seeds(not args.no_train), "longterm": longterm, "h36m": h36m}[part]()
         print(text, "\n")
         if not args.no_write:
             write_section(DOC, f"hmr-{part}", titles[part], text)
