@@ -274,12 +274,13 @@ def _reference_metric_probe(exp, species: str) -> dict[str, dict[str, list[float
 
 
 #: one model on all 15 actions each; a design and its second seed side by side, in the order they were tried (last first)
-H36M_EXPERIMENTS = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg", "h36m_hmr_radians_reg_seed2",
+H36M_EXPERIMENTS = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2", "h36m_hmr_radians_reg",
+                    "h36m_hmr_radians_reg_seed2",
                     "h36m_hmr_radians_decay", "h36m_hmr_radians_hw", "h36m_hmr_radians", "h36m_hmr_radians_seed2",
                     "h36m_hmr_zero_ema", "h36m_hmr_zero_ema_seed2", "h36m_hmr")
 #: the design whose rows are printed in full, with its second seed: the lowest validation loss among the seed-1 runs
 #: that share one validation loss (radians, no horizon weighting: h36m_hmr_radians, _decay, _reg, _reg_h200)
-H36M_CHOSEN = ("h36m_hmr_radians_reg", "h36m_hmr_radians_reg_seed2")
+H36M_CHOSEN = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2")
 
 def _h36m_verdicts(results: dict, zv: dict, fps: float) -> str:
     """Per model: the mean Euler error of every action, and where it is not better than the bar.

@@ -103,6 +103,13 @@ def test_lr_decay_follows_the_epoch_also_on_resume(tmp_path: Path, data_root: Pa
     assert plain.results != straight.results
 
 
+def test_horizon_weighted_linearized_loss_trains(tmp_path: Path, data_root: Path):
+    weighted = 'loss = "linearized"\nhorizon_weighting = "zero_velocity"'
+    run = run_experiment(load_experiment(experiment(tmp_path, data_root, 2, training=weighted)), tmp_path / "w")
+    vals = [c["validation"] for c in run.training.curve]
+    assert len(vals) == 2 and all(np.isfinite(v) and v > 0 for v in vals)
+
+
 def test_bundle_predicts_a_session(tmp_path: Path, data_root: Path):
     run = run_experiment(load_experiment(experiment(tmp_path, data_root)), tmp_path / "m")
     bundle = load_bundle(run.bundle_path)
