@@ -68,7 +68,8 @@ PAPER_TABLE2_HMR = {
 
 
 def header() -> str:
-    return (f"Measured on {platform.machine()}, {torch.get_num_threads()} torch threads, Python "
+    n = torch.get_num_threads()
+    return (f"Measured on {platform.machine()}, {n} torch thread{'s' if n != 1 else ''}, Python "
             f"{platform.python_version()}, torch {torch.__version__}, {time.strftime('%Y-%m-%d')}.")
 
 
