@@ -283,6 +283,7 @@ H36M_EXPERIMENTS = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed
 #: that share one validation loss (radians, no horizon weighting: h36m_hmr_radians, _decay, _reg, _reg_h200)
 H36M_CHOSEN = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2")
 
+
 def _h36m_verdicts(results: dict, zv: dict, fps: float) -> str:
     """Per model: the mean Euler error of every action, and where it is not better than the bar.
 
