@@ -382,6 +382,7 @@ def longterm() -> str:
     walking = build_data(load_experiment(EXPERIMENTS / "h36m_walking_hmr.toml"))  # S5 walking's SRNN windows
     zv_walking = summary(evaluate_model(build_model("zero_velocity", input_size=walking.input_size), walking, 50, 100),
                          walking.fps)["walking"]["euler"]
+    all_actions: dict[str, bool] = {}  # the all-actions Table 1 models: frozen or not
     rows = ["| model | frames | max bone-length rel. error | mean speed last 10 s (mm/s) | recorded mean | max speed | "
             "2 x recorded max | frozen | exploded | mean speed per 10 s (mm/s) | S5 walking Euler error 80 / 160 / 320 / 400 / 1000 ms |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -403,6 +404,8 @@ def longterm() -> str:
         speed = joint_speeds(positions, P.FPS).mean(axis=1)  # (T - 1,) mean over joints
         block = int(10 * P.FPS)
         profile = " / ".join(f"{speed[k : k + block].mean():.0f}" for k in range(0, len(speed), block))
+        if name.startswith("h36m_") and not name.startswith("h36m_walking"):
+            all_actions[name] = r.frozen
         rows.append(f"| {name} | {r.frames} | {r.bone_length_rel_error:.1e} | {r.last_10s_mean_speed:.0f} | "
                     f"{r.recorded_mean_speed:.0f} | {r.max_speed:.0f} | {2 * r.recorded_max_speed:.0f} | "
                     f"{'yes' if r.frozen else 'no'} | {'yes' if r.exploded else 'no'} | {profile} | {short} |")
@@ -412,7 +415,9 @@ def longterm() -> str:
         "`h36m_walking_hmr_2s` on 2 s (the one change, made after the first slowed to 213 mm/s over its last 20 s); "
         "`h36m_walking_res_gru` (hidden 256) and `h36m_walking_lstm3lr` (3 x 256) are the baselines at widths this "
         "CPU trains in minutes (the papers: 1024 and 1000). Other `h36m_*` rows are the all-actions Table 1 models "
-        "(trained on 10-frame outputs): they freeze within 20 s. Every model here predicts exponential maps, so forward "
+        f"(trained on 10-frame outputs): {sum(all_actions.values())} of {len(all_actions)} freeze"
+        + (f", all but {', '.join(f'`{n}`' for n, f in all_actions.items() if not f)}" if not all(all_actions.values())
+           else "") + ". Every model here predicts exponential maps, so forward "
         "kinematics keeps every bone length whatever it predicts; only coordinate models (XYZ) could break them. "
         "Frozen: mean joint speed over the last 10 s below half the recording's; exploded: non-finite or faster "
         "than twice the recording's fastest joint.")
