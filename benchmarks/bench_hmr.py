@@ -275,13 +275,31 @@ def _reference_metric_probe(exp, species: str) -> dict[str, dict[str, list[float
 
 
 #: one model on all 15 actions each; a design and its second seed side by side, in the order they were tried (last first)
-H36M_EXPERIMENTS = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2", "h36m_hmr_radians_reg",
+H36M_EXPERIMENTS = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2", "h36m_hmr_radians_reg_h200_seed3",
+                    "h36m_hmr_radians_reg",
                     "h36m_hmr_radians_reg_seed2",
                     "h36m_hmr_radians_decay", "h36m_hmr_radians_hw", "h36m_hmr_radians", "h36m_hmr_radians_seed2",
                     "h36m_hmr_zero_ema", "h36m_hmr_zero_ema_seed2", "h36m_hmr")
-#: the design whose rows are printed in full, with its second seed: the lowest validation loss among the seed-1 runs
+#: the design whose rows are printed in full, with its other seeds: the lowest validation loss among the seed-1 runs
 #: that share one validation loss (radians, no horizon weighting: h36m_hmr_radians, _decay, _reg, _reg_h200)
-H36M_CHOSEN = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2")
+H36M_CHOSEN = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2", "h36m_hmr_radians_reg_h200_seed3")
+#: windows of the common validation set on which the chosen design's seeds are compared (each seed's own
+#: validation windows follow its seed, so their losses cannot be compared)
+H36M_SEED_VALIDATION = 2048
+
+
+def _seed_selection(names: list[str], data) -> tuple[str, str]:
+    """The seed with the lowest loss on one set of validation windows (held-out blocks of the training subjects,
+    drawn with generator seed 0), and a markdown line per seed. Test rows play no part in the choice."""
+    from labpipe.train import sample_windows, validation_loss
+
+    rng = np.random.default_rng(0)
+    windows = torch.from_numpy(sample_windows(data.validation, 60, H36M_SEED_VALIDATION, rng))
+    weights = torch.as_tensor(data.loss_weights)
+    losses = {n: validation_loss(load_bundle(RUNS / n).build(), windows, 50, "linearized", weights) for n in names}
+    best = min(losses, key=losses.get)
+    lines = [f"- `{n}`: {v:.4f}{' (selected)' if n == best else ''}" for n, v in losses.items()]
+    return best, "\n".join(lines)
 
 
 def _h36m_verdicts(results: dict, zv: dict, fps: float) -> str:
@@ -336,6 +354,8 @@ def h36m() -> str:
                      f"best epoch {m.get('best_epoch', -1) + 1}{_best_validation(bundle, trained)}, "
                      f"{m.get('train_wall_s', 0) / 60:.0f} min.")
     shown = [n for n in H36M_CHOSEN if n in results] or present[:1]
+    selected, selection = _seed_selection(shown, data)
+    shown = [selected] + [n for n in shown if n != selected]  # the '(paper)' rows sit under the selected seed
     rows = {}
     for action in zv:
         for name in shown:
@@ -349,8 +369,12 @@ def h36m() -> str:
         "of those subjects; test on S5's SRNN windows (8 per action). Every design tried is listed, most recent "
         "first; each one's test rows were seen when it finished, so the order of the designs was informed by them. "
         "The full tables show the design with the lowest validation loss among the seed-1 runs that share one "
-        "validation loss (the radians designs without horizon weighting), and its second seed.", "",
+        "validation loss (the radians designs without horizon weighting), with its other seeds.", "",
         *notes, "",
+        f"**Seed selection.** The reported model is the seed of that design with the lowest linearized loss on "
+        f"{H36M_SEED_VALIDATION} validation windows of 60 frames drawn once (generator seed 0) from the held-out "
+        f"blocks of the training subjects, the same windows for every seed; the test windows play no part:", "",
+        selection, "",
         "**mean Euler-angle error over the eight horizons, per action, and where each model misses the bar**", "",
         "The bar (the HMR issue): on Greeting, Posing and Walking Dog the mean at most the HMR paper's and no "
         "horizon worse than zero-velocity, as the tables print them (two decimals); on Walking, Eating and "
