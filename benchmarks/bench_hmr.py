@@ -133,16 +133,7 @@ def animals(train_missing: bool) -> str:
         base = load_experiment(EXPERIMENTS / f"{species}_hmr.toml")
         base_data = build_data(base)
         t_out = base.windows.test_output
-        results = {}
-        for kind in ("zero_velocity", "constant_velocity", "kalman"):
-            model = build_model(kind, input_size=base_data.input_size)
-            results[kind] = evaluate_model(model, base_data, 50, t_out)[species]
-        canonical = EXPERIMENTS / f"{species}_hmr_canonical.toml"
-        if canonical.exists():  # the same extrapolators in the smooth canonical features: stronger baselines
-            can_data = build_data(load_experiment(canonical))
-            for kind in ("constant_velocity", "kalman"):
-                model = build_model(kind, input_size=can_data.input_size)
-                results[f"{kind} (canonical)"] = evaluate_model(model, can_data, 50, t_out)[species]
+        results = _animal_baselines(species, base_data, t_out)
         trained = []
         for path in sorted(EXPERIMENTS.glob(f"{species}_*.toml")):
             exp = load_experiment(path)
@@ -198,6 +189,22 @@ def animals(train_missing: bool) -> str:
     return "\n".join(parts)
 
 
+def _animal_baselines(species: str, base_data, t_out: int) -> dict[str, dict[str, list[float]]]:
+    """Zero-velocity, constant velocity and Kalman on the reference's vector (``base_data``), and the same
+    extrapolators in the smooth canonical features, where they are stronger baselines."""
+    results = {}
+    for kind in ("zero_velocity", "constant_velocity", "kalman"):
+        model = build_model(kind, input_size=base_data.input_size)
+        results[kind] = evaluate_model(model, base_data, 50, t_out)[species]
+    canonical = EXPERIMENTS / f"{species}_hmr_canonical.toml"
+    if canonical.exists():
+        can_data = build_data(load_experiment(canonical))
+        for kind in ("constant_velocity", "kalman"):
+            model = build_model(kind, input_size=can_data.input_size)
+            results[f"{kind} (canonical)"] = evaluate_model(model, can_data, 50, t_out)[species]
+    return results
+
+
 def seeds(train_missing: bool) -> str:
     """The reported fish and mouse models trained with every seed of ANIMAL_SEEDS, beside the baselines."""
     parts = [header(), "",
@@ -210,15 +217,8 @@ def seeds(train_missing: bool) -> str:
         path = EXPERIMENTS / f"{name}.toml"
         first = load_experiment(path)
         data = build_data(first)
-        base = load_experiment(EXPERIMENTS / f"{species}_hmr.toml")
-        base_data = build_data(base)
         t_out = first.windows.test_output
-        baselines = {}
-        for kind in ("zero_velocity", "constant_velocity", "kalman"):
-            baselines[kind] = evaluate_model(build_model(kind, input_size=base_data.input_size), base_data, 50, t_out)
-            if kind != "zero_velocity":  # the same extrapolator in the canonical features
-                model = build_model(kind, input_size=data.input_size)
-                baselines[f"{kind} (canonical)"] = evaluate_model(model, data, 50, t_out)
+        baselines = _animal_baselines(species, build_data(load_experiment(EXPERIMENTS / f"{species}_hmr.toml")), t_out)
         rows = {}
         for k, seed in enumerate(ANIMAL_SEEDS, start=1):
             folder = RUNS / (name if k == 1 else f"{name}_seed{k}")
@@ -230,14 +230,14 @@ def seeds(train_missing: bool) -> str:
         if not rows:
             continue
         cols = horizon_frames(data.fps, available=len(next(iter(rows.values()))["mpjpe"]))
-        best = {ms: min(round(b[species]["mpjpe"][k], 2) for b in baselines.values()) for ms, k in cols}
+        best = {ms: min(round(b["mpjpe"][k], 2) for b in baselines.values()) for ms, k in cols}
         verdicts = []
         for label, r in rows.items():
             misses = [f"{ms} ms ({r['mpjpe'][k]:.2f} against {best[ms]:.2f})" for ms, k in cols
                       if round(r["mpjpe"][k], 2) >= best[ms]]
             verdicts.append(f"- {label}: " + (f"not below the best baseline at {', '.join(misses)}" if misses
                                               else "below every baseline at every horizon"))
-        table = dict(rows) | {b: v[species] for b, v in baselines.items()}
+        table = dict(rows) | baselines
         more = "; ".join(f"`labpipe train {path.relative_to(REPO)} --set experiment.seed={s} -o runs/{name}_seed{k}`"
                          for k, s in enumerate(ANIMAL_SEEDS, 1) if k > 1)
         units = "mm" if species == "mouse" else "au"
@@ -288,7 +288,7 @@ H36M_CHOSEN = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2", "
 H36M_SEED_VALIDATION = 2048
 
 
-def _seed_selection(names: list[str], data) -> tuple[str, str]:
+def _seed_selection(models: dict[str, torch.nn.Module], data) -> tuple[str, str]:
     """The seed with the lowest loss on one set of validation windows (held-out blocks of the training subjects,
     drawn with generator seed 0), and a markdown line per seed. Test rows play no part in the choice."""
     from labpipe.train import sample_windows, validation_loss
@@ -296,7 +296,7 @@ def _seed_selection(names: list[str], data) -> tuple[str, str]:
     rng = np.random.default_rng(0)
     windows = torch.from_numpy(sample_windows(data.validation, 60, H36M_SEED_VALIDATION, rng))
     weights = torch.as_tensor(data.loss_weights)
-    losses = {n: validation_loss(load_bundle(RUNS / n).build(), windows, 50, "linearized", weights) for n in names}
+    losses = {n: validation_loss(m, windows, 50, "linearized", weights) for n, m in models.items()}
     best = min(losses, key=losses.get)
     lines = [f"- `{n}`: {v:.4f}{' (selected)' if n == best else ''}" for n, v in losses.items()]
     return best, "\n".join(lines)
@@ -344,17 +344,18 @@ def h36m() -> str:
     exp = load_experiment(EXPERIMENTS / f"{present[0]}.toml")
     data = build_data(exp)  # the same data for each: they differ in model and training only
     zv = evaluate_model(build_model("zero_velocity", input_size=data.input_size), data, 50, 100)
-    results, notes = {}, []
+    results, models, notes = {}, {}, []
     for name in present:
         bundle = load_bundle(RUNS / name)
-        results[name] = evaluate_model(bundle.build(), data, 50, 100)
+        models[name] = bundle.build()
+        results[name] = evaluate_model(models[name], data, 50, 100)
         m, trained = bundle.metrics, load_experiment(EXPERIMENTS / f"{name}.toml")
         notes.append(f"- `{name}`: `labpipe train benchmarks/experiments/{name}.toml -o runs/{name}`; hidden "
                      f"{bundle.model_config.get('hidden_size')}, {len(bundle.curve)} epochs of 500 batches of 16, "
                      f"best epoch {m.get('best_epoch', -1) + 1}{_best_validation(bundle, trained)}, "
                      f"{m.get('train_wall_s', 0) / 60:.0f} min.")
     shown = [n for n in H36M_CHOSEN if n in results] or present[:1]
-    selected, selection = _seed_selection(shown, data)
+    selected, selection = _seed_selection({n: models[n] for n in shown}, data)
     shown = [selected] + [n for n in shown if n != selected]  # the '(paper)' rows sit under the selected seed
     rows = {}
     for action in zv:

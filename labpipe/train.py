@@ -301,7 +301,7 @@ def zero_velocity_frame_weights(data: ForecastData, t_in: int, t_out: int, seed:
     w = torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32))
     truth = w[:, t_in:]
     held = w[:, t_in - 1 : t_in].expand_as(truth)
-    if loss == "position":
+    if loss == "position":  # without _per_frame_loss's 1e-8 under the root: the weights stay what they were
         if data.positions_torch is None:
             raise LabpipeError("horizon weighting of the position loss needs a differentiable decoder to positions")
         d = data.positions_torch(truth) - data.positions_torch(held)
