@@ -542,7 +542,7 @@ def evaluate_cmd(experiment: Path, bundle_dir: Path | None, kind: str | None, js
     from labpipe.datasets import build_data
     from labpipe.evaluate import evaluate_model, format_table
     from labpipe.experiment import load_experiment
-    from labpipe.models import build_model
+    from labpipe.models import MODEL_KINDS, build_model
 
     if (bundle_dir is None) == (kind is None):
         raise click.UsageError("give exactly one of --bundle or --model")
@@ -552,6 +552,8 @@ def evaluate_cmd(experiment: Path, bundle_dir: Path | None, kind: str | None, js
         model = load_bundle(bundle_dir).build(device)
         name = str(bundle_dir)
     else:
+        if kind not in MODEL_KINDS:
+            raise click.BadParameter(f"{kind!r} is not a model kind ({', '.join(MODEL_KINDS)})", param_hint="--model")
         model = build_model(kind, input_size=data.input_size)
         if getattr(model, "trainable", False):
             raise LabpipeError(f"--model {kind} must be trained first (labpipe train); give its --bundle")
@@ -564,6 +566,30 @@ def evaluate_cmd(experiment: Path, bundle_dir: Path | None, kind: str | None, js
         from labpipe.session import atomic_write
 
         atomic_write(json_out, lambda tmp: tmp.write_text(json.dumps({"model": name, "fps": data.fps, "results": results}, indent=1)))
+
+
+@main.command("ensemble")
+@click.argument("bundles", metavar="BUNDLE...", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Folder of the ensemble bundle.")
+@click.option("--overwrite", is_flag=True, help="Replace a bundle already in OUTPUT.")
+@_fail_cleanly
+def ensemble_cmd(bundles: tuple[Path, ...], output: Path, overwrite: bool) -> None:
+    """Combine trained bundles into one that forecasts their mean.
+
+    The members (two or more, for example one experiment trained with
+    several seeds) must share features, skeleton, frame rate and observed
+    window. The result is a bundle like any other: evaluate, predict, live
+    and batch take it.
+
+    \b
+    Example:
+      labpipe ensemble runs/h36m_seed1 runs/h36m_seed2 runs/h36m_seed3 -o runs/h36m_ensemble
+      labpipe evaluate experiments/h36m.toml --bundle runs/h36m_ensemble
+    """
+    from labpipe.ensemble import write_ensemble
+
+    out = write_ensemble(bundles, output, overwrite=overwrite)
+    click.echo(f"{out}: ensemble of {len(bundles)} bundles")
 
 
 @main.command("predict")

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from labpipe.cli.main import main
 
-COMMANDS = ["ingest", "fit", "info", "skeletons", "demo", "clean", "lift", "calibrate", "triangulate", "export", "train", "evaluate", "predict"]
+COMMANDS = ["ingest", "fit", "info", "skeletons", "demo", "clean", "lift", "calibrate", "triangulate", "export", "train", "evaluate", "predict", "ensemble"]
 
 
 def run(*args: str):

@@ -287,3 +287,20 @@ def test_a_missing_first_bone_interrupts_the_yaw_only_for_a_window(mouse):
         assert np.isfinite(fc).all()
         np.testing.assert_allclose(live.last_features, pred.features[t - 11], atol=1e-4)
         live.prepare()
+
+
+def test_live_ensemble_forecast_equals_predict_session(fish):
+    """An ensemble bundle runs live through the generic torch path and forecasts what predict writes offline."""
+    from labpipe.ensemble import ensemble_bundle
+    from labpipe.predict import predict_session
+
+    members = [tiny_bundle("liex_canonical", "fish", yaw_reference=-2, model_kind=k) for k in ("hmr", "res_gru")]
+    bundle = ensemble_bundle(members, ["hmr", "res_gru"])
+    pred = predict_session(bundle, fish, 200.0, "s")
+    live = ModelForecaster(bundle, fish.skeleton, horizon_ms=200)
+    assert not live.cache_terms  # no per-frame HMR terms for an ensemble: the whole window goes through torch
+    for t in range(40):
+        live.push(fish.keypoints[t])
+        live.prepare()
+    assert live.forecast() is not None
+    np.testing.assert_allclose(live.last_features, pred.features[28], atol=1e-4)

@@ -15,11 +15,14 @@ torch.Size([1, 10, 12])
 Kinds (:data:`MODEL_KINDS`): ``hmr`` (:class:`HMR`), ``zero_velocity``,
 ``constant_velocity``, ``kalman`` (constant-acceleration Kalman filter),
 ``res_gru``, ``lstm3lr``, ``erd`` and ``xyz_lstm``; see
-:mod:`labpipe.models.hmr` and :mod:`labpipe.models.baselines`.
+:mod:`labpipe.models.hmr` and :mod:`labpipe.models.baselines`. A bundle may
+also hold an ``ensemble`` of trained forecasters (:class:`Ensemble`, the mean
+of their forecasts; :data:`BUNDLE_KINDS`).
 """
 
-from labpipe.models.registry import MODEL_KINDS, Forecaster, build_model, model_class
+from labpipe.models.registry import BUNDLE_KINDS, MODEL_KINDS, Forecaster, build_model, model_class
 from labpipe.models.hmr import HMR, neighbour_sums
+from labpipe.models.ensemble import Ensemble
 from labpipe.models.baselines import (
     ERD,
     LSTM3LR,
@@ -33,6 +36,8 @@ from labpipe.models.baselines import (
 
 __all__ = [
     "MODEL_KINDS",
+    "BUNDLE_KINDS",
+    "Ensemble",
     "Forecaster",
     "build_model",
     "model_class",

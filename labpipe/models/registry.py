@@ -35,7 +35,7 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-__all__ = ["Forecaster", "MODEL_KINDS", "build_model", "model_class"]
+__all__ = ["Forecaster", "MODEL_KINDS", "BUNDLE_KINDS", "build_model", "model_class"]
 
 #: Names accepted by :func:`build_model`, in the order the paper's tables use.
 MODEL_KINDS: tuple[str, ...] = (
@@ -48,6 +48,10 @@ MODEL_KINDS: tuple[str, ...] = (
     "erd",
     "xyz_lstm",
 )
+
+#: What a bundle may hold: an experiment's kind, or an ``ensemble`` of trained bundles
+#: (:mod:`labpipe.models.ensemble`, made by ``labpipe ensemble``, never by an experiment).
+BUNDLE_KINDS: tuple[str, ...] = (*MODEL_KINDS, "ensemble")
 
 
 class Forecaster(nn.Module):
@@ -127,7 +131,7 @@ class Forecaster(nn.Module):
 def _classes() -> dict[str, type[Forecaster]]:
     # Imported here, not at module top, because the model modules import
     # Forecaster from this one.
-    from labpipe.models import baselines, hmr
+    from labpipe.models import baselines, ensemble, hmr
 
     table: dict[str, type[Forecaster]] = {
         cls.kind: cls
@@ -140,9 +144,10 @@ def _classes() -> dict[str, type[Forecaster]]:
             baselines.LSTM3LR,
             baselines.ERD,
             baselines.XYZLSTM,
+            ensemble.Ensemble,
         )
     }
-    assert tuple(table) == MODEL_KINDS, (tuple(table), MODEL_KINDS)
+    assert tuple(table) == BUNDLE_KINDS, (tuple(table), BUNDLE_KINDS)
     return table
 
 
@@ -152,11 +157,11 @@ def model_class(kind: str) -> type[Forecaster]:
     Raises
     ------
     ValueError
-        If ``kind`` is not one of :data:`MODEL_KINDS`.
+        If ``kind`` is not one of :data:`BUNDLE_KINDS`.
     """
     table = _classes()
     if kind not in table:
-        raise ValueError(f"unknown model kind {kind!r}; choose one of {', '.join(MODEL_KINDS)}")
+        raise ValueError(f"unknown model kind {kind!r}; choose one of {', '.join(BUNDLE_KINDS)}")
     return table[kind]
 
 
@@ -166,7 +171,7 @@ def build_model(kind: str, input_size: int, **params: Any) -> Forecaster:
     Parameters
     ----------
     kind : str
-        One of :data:`MODEL_KINDS`.
+        One of :data:`BUNDLE_KINDS` (``ensemble`` takes ``members``).
     input_size : int
         ``D``, values per frame in model space (12 for the mouse chain, 60
         for the fish, 54 for normalised H3.6M exp-maps, ...).
