@@ -12,7 +12,8 @@ trains and is evaluated through one harness with one set of metrics:
 ``liex``
     Lie-X fish or mouse: the reference's preprocessing and its Lie rotation
     vectors in radians (no normalisation, as the reference); test on its 8
-    fixed windows of the test subject. Metrics: the reference's Table 2
+    fixed windows of the test subject, or with ``test_stride = k`` on a
+    window every k frames of it. Metrics: the reference's Table 2
     number (its definition in :func:`labpipe.protocols.liex.reference_error`)
     and the position error in the data's units after FK with the window's
     own bone lengths.
@@ -256,7 +257,10 @@ def _liex(exp: Experiment) -> ForecastData:
         raise InputError(exp.path, f"[data] features must be 'lie', 'transport', 'canonical' or 'xyz', found {kind!r}")
     skeleton = load_skeleton(f"liex-{species}")
     t_in, t_out = exp.windows.input, exp.windows.test_output
-    feats, positions = P.test_windows(root, species)
+    stride = exp.data.get("test_stride")  # None: the reference's 8 windows
+    if stride is not None and (not isinstance(stride, int) or isinstance(stride, bool) or stride < 1):
+        raise InputError(exp.path, f"[data] test_stride must be a whole number of frames >= 1, found {stride!r}")
+    feats, positions = P.test_windows(root, species, stride)
     if feats.shape[1] < 50 + t_out:
         raise InputError(exp.path, f"[windows] test_output {t_out} exceeds the protocol's {feats.shape[1] - 50} frames")
     feats = feats[:, 50 - t_in : 50 + t_out]

@@ -184,6 +184,17 @@ def test_test_windows_layout(species: str, n_joints: int, n_frames: int, liex_ro
     np.testing.assert_allclose(features, _reference_features(positions), atol=1e-9)
 
 
+@pytest.mark.parametrize("species, stride", [("fish", 10), ("mouse", 5)])
+def test_strided_test_windows_cover_the_test_subject(species: str, stride: int, liex_root: Path) -> None:
+    features, positions = liex.test_windows(liex_root, species, stride)
+    track = liex.load_track(liex.track_path(liex_root, species, liex.SPLITS[species].test), species)
+    length = liex.SPLITS[species].window_length
+    assert len(positions) == (len(track) - length) // stride + 1
+    np.testing.assert_array_equal(positions[7], track[7 * stride : 7 * stride + length])
+    np.testing.assert_array_equal(positions[-1, -1], track[(len(positions) - 1) * stride + length - 1])
+    np.testing.assert_allclose(features, _reference_features(positions), atol=1e-9)
+
+
 def test_fish_preprocessing_on_real_data(liex_root: Path) -> None:
     raw = liex.read_raw(liex.track_path(liex_root, "fish", "S6"), "fish")
     track = liex.load_track(liex.track_path(liex_root, "fish", "S6"), "fish")

@@ -14,6 +14,8 @@ from labpipe.io import read
 from labpipe.predict import predict_session
 from labpipe.prediction import write_prediction
 from labpipe.runner import run_experiment
+from labpipe.evaluate import evaluate_model
+from labpipe.models import build_model
 
 FRAMES = {"S1": 400, "S2": 1200, "S3": 300, "S4": 300}
 
@@ -43,7 +45,8 @@ def data_root(tmp_path_factory) -> Path:
     return root
 
 
-def experiment(tmp_path: Path, root: Path, epochs: int = 2, kind: str = "hmr", training: str = "") -> Path:
+def experiment(tmp_path: Path, root: Path, epochs: int = 2, kind: str = "hmr", training: str = "",
+               data: str = "") -> Path:
     p = tmp_path / f"exp_{kind}_{epochs}.toml"
     p.write_text(f"""
 [experiment]
@@ -55,6 +58,7 @@ protocol = "liex"
 species = "mouse"
 root = "{root}"
 validation_fraction = 0.3
+{data}
 [windows]
 input = 50
 output = 5
@@ -122,6 +126,27 @@ def test_bundle_predicts_a_session(tmp_path: Path, data_root: Path):
     assert first < 12.0
     out = write_prediction(pred, tmp_path / "p.h5", str(run.bundle_path), "S2.txt")
     assert out.exists()
+
+
+def test_test_stride_cuts_windows_all_along_the_test_subject(tmp_path: Path, data_root: Path):
+    from labpipe.datasets import build_data
+    from labpipe.errors import InputError
+    from labpipe.protocols import liex as P
+
+    reference = build_data(load_experiment(experiment(tmp_path, data_root)))
+    dense = build_data(load_experiment(experiment(tmp_path, data_root, data="test_stride = 100")))
+    track = P.load_track(data_root / "mouse" / "S2.txt", "mouse")
+    length = P.SPLITS["mouse"].window_length
+    assert len(reference.test["mouse"]) == 8
+    assert len(dense.test["mouse"]) == (len(track) - length) // 100 + 1
+    # window k starts at preprocessed frame 100 k: 50 observed + 25 test frames of the track there (lie features)
+    np.testing.assert_allclose(dense.test["mouse"][3], P.rotation_features(track[300 : 300 + 75]), atol=1e-6)
+    zv = build_model("zero_velocity", input_size=dense.input_size)
+    errors = evaluate_model(zv, dense, 50, 25)["mouse"]["mpjpe"]
+    assert len(errors) == 25 and np.isfinite(errors).all()
+    for bad in ("0", "2.5", '"5"'):
+        with pytest.raises(InputError, match="test_stride"):
+            build_data(load_experiment(experiment(tmp_path, data_root, data=f"test_stride = {bad}")))
 
 
 def test_non_learned_baselines_skip_training(tmp_path: Path, data_root: Path):

@@ -345,8 +345,8 @@ def reference_bone_lengths(root: Path, species: str) -> NDArray[np.float64]:
     return np.round(chain_bone_lengths(pos[0, SPLITS[species].n_in]), 2)
 
 
-def test_windows(root: Path, species: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The reference's 8 test windows of the test subject.
+def test_windows(root: Path, species: str, stride: int | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The reference's 8 test windows of the test subject, or windows all along it.
 
     Parameters
     ----------
@@ -354,21 +354,33 @@ def test_windows(root: Path, species: str) -> tuple[NDArray[np.float64], NDArray
         The ``liex`` data folder (holding ``fish/`` and ``mouse/``).
     species
         ``"fish"`` (S6, 150 frames) or ``"mouse"`` (S2, 125 frames).
+    stride
+        None: the reference's 8 windows (``SPLITS[species].starts``, the
+        paper's Table 2). An int k >= 1: a window starting at every k-th
+        preprocessed frame (0, k, 2k, ...) while a whole one fits: with 8
+        windows a difference of a few per cent between two forecasters is
+        within the sampling noise, with a couple of hundred it is not.
 
     Returns
     -------
-    features : (8, 50 + n_out, 3 (J - 1))
+    features : (N, 50 + n_out, 3 (J - 1))
         :func:`rotation_features` of the frames (radians).
-    positions : (8, 50 + n_out, J, 3)
+    positions : (N, 50 + n_out, J, 3)
         Root-centred preprocessed positions (tracker units).
         Frames 0-49 are observed, 50 onwards the ground truth.
     """
     split = SPLITS[_check_species(species)]
     pos = load_track(track_path(root, species, split.test), species)
-    last = split.starts[-1] - 1 + split.window_length
+    if stride is None:
+        starts = np.asarray(split.starts) - 1  # 1-based -> 0-based
+    else:
+        if int(stride) < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        starts = np.arange(0, max(len(pos) - split.window_length + 1, 1), int(stride))
+    last = starts[-1] + split.window_length
     if last > len(pos):
         raise ValueError(f"{species} {split.test} has {len(pos)} preprocessed frames, the windows need {last}")
-    rows = (np.asarray(split.starts)[:, None] - 1) + np.arange(split.window_length)  # 1-based -> 0-based
+    rows = starts[:, None] + np.arange(split.window_length)
     windows = pos[rows]
     return rotation_features(windows), windows
 
