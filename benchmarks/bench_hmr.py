@@ -5,7 +5,7 @@ Rewrites the ``hmr-*`` sections of ``docs/benchmarks.md``. From the repository r
     python benchmarks/bench_hmr.py speed       # forward latency at batch 1, training throughput
     python benchmarks/bench_hmr.py protocol    # zero-velocity rows of Table 1 through the harness
     python benchmarks/bench_hmr.py animals     # fish and mouse: HMR vs zero-velocity, constant velocity, Kalman
-    python benchmarks/bench_hmr.py seeds       # the reported fish and mouse models trained with four seeds
+    python benchmarks/bench_hmr.py seeds       # fish and mouse designs with four seeds, alone and as an ensemble
     python benchmarks/bench_hmr.py longterm    # 50 s of walking from a 2 s seed, every runs/h36m_* bundle
     python benchmarks/bench_hmr.py all
 
@@ -61,6 +61,10 @@ RES_GRU_PUBLISHED = {  # Martinez et al.'s Res-GRU, 80-400 ms, as the HMR issue 
 CHOSEN = {"fish": "fish_hmr_canonical", "mouse": "mouse_hmr_canonical_small_ema"}
 #: seeds of the reported animal models: the experiment's own first, then three more (bundles runs/<name>_seed<k>)
 ANIMAL_SEEDS = (123456789, 987654321, 11, 12)
+#: the animal designs trained with every seed: the reported ones, and the fish with the mouse's training recipe
+SEED_DESIGNS = {"mouse": ("mouse_hmr_canonical_small_ema",), "fish": ("fish_hmr_canonical", "fish_hmr_canonical_hw_ema")}
+#: frames between test windows on the whole test subject (about 200 windows each)
+DENSE_STRIDE = {"mouse": 5, "fish": 10}
 PAPER_TABLE2_HMR = {
     "fish": [0.40, 0.48, 0.44, 0.28, 0.13, 0.12, 0.13, 0.11],
     "mouse": [0.39, 0.44, 0.56, 0.63, 0.69, 0.68, 0.67, 0.70],
@@ -77,9 +81,11 @@ def speed() -> str:
     lines = [header(), ""]
     torch.set_num_threads(1)
     rows = ["| model | D | p50 ms | p99 ms |", "|---|---|---|---|"]
-    for kind in ("hmr", "res_gru", "kalman"):
+    for kind in ("hmr", "res_gru", "kalman", "ensemble"):
         for d, name in ((12, "mouse"), (60, "fish")):
-            m = build_model(kind, input_size=d).eval()
+            # ensemble: four HMRs of the default size, as `labpipe ensemble` of four seeds builds
+            params = {"members": [{"kind": "hmr", "config": {"input_size": d}}] * 4} if kind == "ensemble" else {}
+            m = build_model(kind, input_size=d, **params).eval()
             x = torch.randn(1, 50, d)
             with torch.inference_mode():
                 for _ in range(20):
@@ -89,7 +95,8 @@ def speed() -> str:
                     t = time.perf_counter()
                     m(x, 10)
                     ts.append((time.perf_counter() - t) * 1000)
-            rows.append(f"| {kind} | {d} ({name}) | {np.percentile(ts, 50):.2f} | {np.percentile(ts, 99):.2f} |")
+            label = "ensemble of 4 hmr" if kind == "ensemble" else kind
+            rows.append(f"| {label} | {d} ({name}) | {np.percentile(ts, 50):.2f} | {np.percentile(ts, 99):.2f} |")
     lines += ["Forward pass for one 50-frame window at batch 1, 10 frames ahead, 1 thread (300 runs):", "", *rows, ""]
     torch.set_num_threads(max(1, torch.get_num_threads()))
     torch.set_num_threads(2)
@@ -189,61 +196,93 @@ def animals(train_missing: bool) -> str:
     return "\n".join(parts)
 
 
-def _animal_baselines(species: str, base_data, t_out: int) -> dict[str, dict[str, list[float]]]:
+def _animal_baselines(species: str, base_data, t_out: int, overrides: dict | None = None) -> dict[str, dict[str, list[float]]]:
     """Zero-velocity, constant velocity and Kalman on the reference's vector (``base_data``), and the same
-    extrapolators in the smooth canonical features, where they are stronger baselines."""
+    extrapolators in the smooth canonical features, where they are stronger baselines (``overrides`` applied
+    to the canonical experiment too, e.g. its test windows)."""
     results = {}
     for kind in ("zero_velocity", "constant_velocity", "kalman"):
         model = build_model(kind, input_size=base_data.input_size)
         results[kind] = evaluate_model(model, base_data, 50, t_out)[species]
     canonical = EXPERIMENTS / f"{species}_hmr_canonical.toml"
     if canonical.exists():
-        can_data = build_data(load_experiment(canonical))
+        can_data = build_data(load_experiment(canonical, overrides))
         for kind in ("constant_velocity", "kalman"):
             model = build_model(kind, input_size=can_data.input_size)
             results[f"{kind} (canonical)"] = evaluate_model(model, can_data, 50, t_out)[species]
     return results
 
 
+def _seed_folders(name: str, train_missing: bool, data) -> list[tuple[int, Path]]:
+    """(seed, bundle folder) of every trained seed of experiment ``name``; trains the missing ones if asked."""
+    path = EXPERIMENTS / f"{name}.toml"
+    found = []
+    for k, seed in enumerate(ANIMAL_SEEDS, start=1):
+        folder = RUNS / (name if k == 1 else f"{name}_seed{k}")
+        if not (folder / "model.json").exists():
+            if not train_missing:
+                continue
+            run_experiment(load_experiment(path, {"experiment.seed": seed}), folder, data=data)
+        found.append((seed, folder))
+    return found
+
+
+def _misses(rows: dict, baselines: dict, cols) -> list[str]:
+    """Per row, a line naming every horizon where it is not below the best baseline (to two decimals)."""
+    best = {ms: min(round(b["mpjpe"][k], 2) for b in baselines.values()) for ms, k in cols}
+    lines = []
+    for label, r in rows.items():
+        misses = [f"{ms} ms ({r['mpjpe'][k]:.2f} against {best[ms]:.2f})" for ms, k in cols
+                  if round(r["mpjpe"][k], 2) >= best[ms]]
+        lines.append(f"- {label}: " + (f"not below the best baseline at {', '.join(misses)}" if misses
+                                       else "below every baseline at every horizon"))
+    return lines
+
+
 def seeds(train_missing: bool) -> str:
-    """The reported fish and mouse models trained with every seed of ANIMAL_SEEDS, beside the baselines."""
+    """Every design of SEED_DESIGNS trained with every seed of ANIMAL_SEEDS, alone and as one ensemble, beside
+    the baselines, on the reference's 8 test windows and on windows all along the test subject."""
+    from labpipe.ensemble import ensemble_bundle
+    from labpipe.protocols import liex as P
+
     parts = [header(), "",
-             "Each reported model's experiment trained again with other seeds, everything else the same (the "
-             "training draws, the dropout masks and the validation windows follow the seed). Baselines as in the "
-             "Table 2 section: zero-velocity, constant velocity and Kalman, in the reference's vector and in the "
-             "canonical features.", ""]
+             "Each design's experiment trained with four seeds, everything else the same (the training draws, the "
+             "dropout masks and the validation windows follow the seed), and the four as one ensemble: the mean "
+             "of their forecasts (`labpipe ensemble`). Baselines as in the Table 2 section: zero-velocity, "
+             "constant velocity and Kalman, in the reference's vector and in the canonical features. Each is "
+             "measured twice: on the reference's 8 test windows (Table 2), and on a window every few frames of "
+             "the whole test subject (`[data] test_stride`), where a difference of a per cent is not the "
+             "sampling noise of 8 windows.", ""]
     for species in ("mouse", "fish"):
-        name = CHOSEN[species]
-        path = EXPERIMENTS / f"{name}.toml"
-        first = load_experiment(path)
-        data = build_data(first)
-        t_out = first.windows.test_output
-        baselines = _animal_baselines(species, build_data(load_experiment(EXPERIMENTS / f"{species}_hmr.toml")), t_out)
-        rows = {}
-        for k, seed in enumerate(ANIMAL_SEEDS, start=1):
-            folder = RUNS / (name if k == 1 else f"{name}_seed{k}")
-            if not (folder / "model.json").exists():
-                if not train_missing:
-                    continue
-                run_experiment(load_experiment(path, {"experiment.seed": seed}), folder, data=data)
-            rows[f"seed {seed}"] = evaluate_model(load_bundle(folder).build(), data, 50, t_out)[species]
-        if not rows:
-            continue
-        cols = horizon_frames(data.fps, available=len(next(iter(rows.values()))["mpjpe"]))
-        best = {ms: min(round(b["mpjpe"][k], 2) for b in baselines.values()) for ms, k in cols}
-        verdicts = []
-        for label, r in rows.items():
-            misses = [f"{ms} ms ({r['mpjpe'][k]:.2f} against {best[ms]:.2f})" for ms, k in cols
-                      if round(r["mpjpe"][k], 2) >= best[ms]]
-            verdicts.append(f"- {label}: " + (f"not below the best baseline at {', '.join(misses)}" if misses
-                                              else "below every baseline at every horizon"))
-        table = dict(rows) | baselines
-        more = "; ".join(f"`labpipe train {path.relative_to(REPO)} --set experiment.seed={s} -o runs/{name}_seed{k}`"
-                         for k, s in enumerate(ANIMAL_SEEDS, 1) if k > 1)
+        stride = DENSE_STRIDE[species]
+        test_sets = {"the reference's 8 windows": {},
+                     f"every {stride} frames of {P.SPLITS[species].test}": {"data.test_stride": stride}}
         units = "mm" if species == "mouse" else "au"
-        parts += [f"### {species}: `{name}`", "", f"Other seeds: {more}.", "",
-                  format_table(table, data.fps, "mpjpe", title=f"mean per-joint position error ({units})"), "",
-                  "Against the best baseline at each horizon:", "", *verdicts, ""]
+        for name in SEED_DESIGNS[species]:
+            path = EXPERIMENTS / f"{name}.toml"
+            folders = _seed_folders(name, train_missing, build_data(load_experiment(path)))
+            if not folders:
+                continue
+            bundles = [load_bundle(f) for _, f in folders]
+            models = {f"seed {seed}": b.build() for (seed, _), b in zip(folders, bundles)}
+            if len(bundles) > 1:
+                models[f"ensemble of the {len(bundles)}"] = ensemble_bundle(bundles, [str(f) for _, f in folders]).build()
+            more = "; ".join(f"`labpipe train {path.relative_to(REPO)} --set experiment.seed={s} -o "
+                             f"{f.relative_to(REPO)}`" for s, f in folders[1:])
+            parts += [f"### {species}: `{name}`", "", f"Other seeds: {more}. Ensemble: `labpipe ensemble "
+                      + " ".join(str(f.relative_to(REPO)) for _, f in folders) + f" -o runs/{name}_ensemble`.", ""]
+            for title, overrides in test_sets.items():
+                exp = load_experiment(path, overrides)
+                data = build_data(exp)
+                t_out = exp.windows.test_output
+                base = build_data(load_experiment(EXPERIMENTS / f"{species}_hmr.toml", overrides))
+                baselines = _animal_baselines(species, base, t_out, overrides)
+                rows = {label: evaluate_model(m, data, 50, t_out)[species] for label, m in models.items()}
+                cols = horizon_frames(data.fps, available=len(next(iter(rows.values()))["mpjpe"]))
+                parts += [format_table(rows | baselines, data.fps, "mpjpe",
+                                       title=f"mean per-joint position error ({units}), {title} "
+                                             f"({len(data.test[species])} windows)"), "",
+                          "Against the best baseline at each horizon:", "", *_misses(rows, baselines, cols), ""]
     return "\n".join(parts).rstrip()
 
 
@@ -355,6 +394,15 @@ def h36m() -> str:
                      f"best epoch {m.get('best_epoch', -1) + 1}{_best_validation(bundle, trained)}, "
                      f"{m.get('train_wall_s', 0) / 60:.0f} min.")
     shown = [n for n in H36M_CHOSEN if n in results] or present[:1]
+    if len(shown) > 1:  # the chosen design's seeds as one model: the mean of their forecasts
+        from labpipe.ensemble import ensemble_bundle
+
+        name = f"{shown[0]}_ensemble"
+        models[name] = ensemble_bundle([load_bundle(RUNS / n) for n in shown], [f"runs/{n}" for n in shown]).build()
+        results[name] = evaluate_model(models[name], data, 50, 100)
+        notes.insert(0, f"- `{name}`: the mean of the forecasts of " + ", ".join(f"`{n}`" for n in shown)
+                     + f" (`labpipe ensemble {' '.join(f'runs/{n}' for n in shown)} -o runs/{name}`).")
+        shown = [name, *shown]
     selected, selection = _seed_selection({n: models[n] for n in shown}, data)
     shown = [selected] + [n for n in shown if n != selected]  # the '(paper)' rows sit under the selected seed
     rows = {}
@@ -370,11 +418,13 @@ def h36m() -> str:
         "of those subjects; test on S5's SRNN windows (8 per action). Every design tried is listed, most recent "
         "first; each one's test rows were seen when it finished, so the order of the designs was informed by them. "
         "The full tables show the design with the lowest validation loss among the seed-1 runs that share one "
-        "validation loss (the radians designs without horizon weighting), with its other seeds.", "",
+        "validation loss (the radians designs without horizon weighting), with its other seeds and the ensemble "
+        "of its seeds.", "",
         *notes, "",
-        f"**Seed selection.** The reported model is the seed of that design with the lowest linearized loss on "
-        f"{H36M_SEED_VALIDATION} validation windows of 60 frames drawn once (generator seed 0) from the held-out "
-        f"blocks of the training subjects, the same windows for every seed; the test windows play no part:", "",
+        f"**Seed selection.** The reported model is the one of that design's seeds and their ensemble with the "
+        f"lowest linearized loss on {H36M_SEED_VALIDATION} validation windows of 60 frames drawn once (generator "
+        f"seed 0) from the held-out blocks of the training subjects, the same windows for every candidate; the "
+        f"test windows play no part in it (the ensemble's test rows were seen before it became a candidate):", "",
         selection, "",
         "**mean Euler-angle error over the eight horizons, per action, and where each model misses the bar**", "",
         "The bar (the HMR issue): on Greeting, Posing and Walking Dog the mean at most the HMR paper's and no "

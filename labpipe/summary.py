@@ -63,9 +63,17 @@ def describe_bundle(bundle: "Bundle", source: str = "") -> str:  # noqa: F821
 
     sk = Skeleton.from_toml(bundle.skeleton_toml, "<bundle>")
     exp = bundle.experiment
+    if bundle.kind == "ensemble":  # one line per member: the config of each is as long as a single model's
+        members = bundle.model_config.get("members", [])
+        record = exp.get("ensemble", [{}] * len(members))
+        model = f"ensemble of {len(members)}, the mean of their forecasts:" + "".join(
+            f"\n  - {m['kind']} {m['config']} from {r.get('bundle', '?')} (seed {r.get('seed', '?')})"
+            for m, r in zip(members, record))
+    else:
+        model = f"{bundle.kind} {bundle.model_config}"
     lines = [
         f"bundle:      {source}",
-        f"model:       {bundle.kind} {bundle.model_config}",
+        f"model:       {model}",
         f"trained by:  labpipe {bundle.labpipe_version} on {exp.get('data', {}).get('protocol', '?')} data "
         f"({bundle.features.get('kind')}), {bundle.fps:g} fps",
         f"skeleton:    {describe_skeleton(sk)}",

@@ -87,6 +87,9 @@ def test_cli_writes_the_ensemble_and_refuses_to_overwrite(tmp_path: Path):
     assert r.exit_code == 1 and "--overwrite" in r.output
     assert (tmp_path / "ens" / "model.json").read_bytes() == before
     assert runner.invoke(main, [*args, "--overwrite"]).exit_code == 0
+    info = runner.invoke(main, ["info", str(tmp_path / "ens")])
+    assert info.exit_code == 0 and "ensemble of 2" in info.output
+    assert f"from {tmp_path / 'm2'} (seed 2)" in info.output
 
 
 @pytest.mark.parametrize(
