@@ -56,15 +56,14 @@ RES_GRU_PUBLISHED = {  # Martinez et al.'s Res-GRU, 80-400 ms, as the HMR issue 
     "eating": [0.23, 0.39, 0.62, 0.76],
     "smoking": [0.33, 0.61, 1.05, 1.15],
 }
-#: the model each species' Table 2 rows are reported for, chosen by its validation loss among the
-#: heading-canonical designs (all trained on the same training blocks, validated on the same held-out blocks)
-CHOSEN = {"fish": "fish_hmr_canonical", "mouse": "mouse_hmr_canonical_small_ema"}
 #: seeds of the reported animal models: the experiment's own first, then three more (bundles runs/<name>_seed<k>)
 ANIMAL_SEEDS = (123456789, 987654321, 11, 12)
 #: the animal designs trained with every seed: the reported ones, and the fish with the mouse's training recipe
 SEED_DESIGNS = {"mouse": ("mouse_hmr_canonical_small_ema",), "fish": ("fish_hmr_canonical", "fish_hmr_canonical_hw_ema")}
 #: frames between test windows on the whole test subject (about 200 windows each)
 DENSE_STRIDE = {"mouse": 5, "fish": 10}
+#: validation windows the animal candidates are compared on (_animal_selection)
+ANIMAL_VALIDATION = 2048
 PAPER_TABLE2_HMR = {
     "fish": [0.40, 0.48, 0.44, 0.28, 0.13, 0.12, 0.13, 0.11],
     "mouse": [0.39, 0.44, 0.56, 0.63, 0.69, 0.68, 0.67, 0.70],
@@ -162,12 +161,24 @@ def animals(train_missing: bool) -> str:
                            f"{m.get('train_wall_s', 0) / 60:.1f} min at {m.get('train_windows_per_s', 0):.0f} windows/s.")
         units = "mm" if species == "mouse" else "au"
         probe = _reference_metric_probe(base, species)
-        paper = {name: PAPER_TABLE2_HMR[species] for name in (f"{species}_hmr", CHOSEN[species]) if name in results}
+        candidates = _animal_candidates(species, False)
+        reported = "none (no seed bundles in runs/)"
+        if candidates:
+            models = {label: _build(folders) for label, (_, folders) in candidates.items()}
+            reported, _ = _animal_selection(species, models)
+            design, folders = candidates[reported]
+            if folders == [RUNS / design] and design in results:  # the experiment's own seed: its row is above
+                reported = design
+            else:
+                can = build_data(load_experiment(EXPERIMENTS / f"{design}.toml"))
+                results[reported] = evaluate_model(models[reported], can, 50, t_out)[species]
+        paper = {name: PAPER_TABLE2_HMR[species] for name in (f"{species}_hmr", reported) if name in results}
         parts += [
             f"### {species}: test subject {P.SPLITS[species].test}, {len(base_data.test[species])} windows, "
             f"50 frames in, {t_out} out", "", *trained, "",
-            f"Reported {species} model: `{CHOSEN[species]}`, the lowest validation loss among the canonical "
-            f"designs that share one validation loss. Every design tried is listed; each one's test rows were "
+            f"Reported {species} model: `{reported}`, the lowest zero-velocity-relative validation error among "
+            f"the seeds and seed ensembles of {', '.join(f'`{d}`' for d in SEED_DESIGNS[species])} (the seed-spread "
+            f"section has the rule and every candidate). Every design tried is listed; each one's test rows were "
             f"seen when it finished, so the order of the designs was informed by them.", "",
             format_table(results, base_data.fps, "mpjpe", title=f"mean per-joint position error ({units})"), "",
             format_table(results, base_data.fps, "reference", title="the reference's Table 2 metric (rad)", paper=paper), "",
@@ -213,7 +224,7 @@ def _animal_baselines(species: str, base_data, t_out: int, overrides: dict | Non
     return results
 
 
-def _seed_folders(name: str, train_missing: bool, data) -> list[tuple[int, Path]]:
+def _seed_folders(name: str, train_missing: bool, data=None) -> list[tuple[int, Path]]:
     """(seed, bundle folder) of every trained seed of experiment ``name``; trains the missing ones if asked."""
     path = EXPERIMENTS / f"{name}.toml"
     found = []
@@ -239,10 +250,59 @@ def _misses(rows: dict, baselines: dict, cols) -> list[str]:
     return lines
 
 
+def _animal_candidates(species: str, train_missing: bool) -> dict[str, tuple[str, list[Path]]]:
+    """Label -> (design, bundle folders) of every seed of every SEED_DESIGNS design, and of each design's
+    ensemble of its seeds; trains missing seeds if asked."""
+    out = {}
+    for name in SEED_DESIGNS[species]:
+        path = EXPERIMENTS / f"{name}.toml"
+        folders = _seed_folders(name, train_missing, build_data(load_experiment(path)) if train_missing else None)
+        for seed, folder in folders:
+            out[f"{name} seed {seed}"] = (name, [folder])
+        if len(folders) > 1:
+            out[f"{name} ensemble of the {len(folders)}"] = (name, [f for _, f in folders])
+    return out
+
+
+def _build(folders: list[Path]) -> torch.nn.Module:
+    """One bundle's model, or the ensemble of several."""
+    from labpipe.ensemble import ensemble_bundle
+
+    bundles = [load_bundle(f) for f in folders]
+    return bundles[0].build() if len(bundles) == 1 else ensemble_bundle(bundles, [str(f) for f in folders]).build()
+
+
+def _animal_selection(species: str, models: dict[str, torch.nn.Module]) -> tuple[str, str]:
+    """The candidate with the lowest zero-velocity-relative position error on common validation windows,
+    and a markdown line per candidate. Test windows play no part.
+
+    The score: ANIMAL_VALIDATION windows of 50 + 25 frames drawn once (generator seed 0) from the held-out
+    blocks of the training subjects, the same for every candidate; each predicted frame's mean joint distance
+    (in mean bone lengths) weighted by 1 / zero-velocity's there on the training data, the weighted mean
+    divided by zero-velocity's own on these windows: about the mean over the 25 frames of the error as a
+    fraction of zero-velocity's (1 is zero-velocity), the form of the issue's bar (below the baselines at
+    every horizon). Every candidate is scored the same way whatever loss it was trained with.
+    """
+    from labpipe.train import sample_windows, validation_loss, zero_velocity_frame_weights
+
+    data = build_data(load_experiment(EXPERIMENTS / f"{species}_hmr_canonical.toml"))  # the designs share it
+    t_out = 25
+    rng = np.random.default_rng(0)
+    w = data.window_transform(sample_windows(data.validation, 50 + t_out, ANIMAL_VALIDATION, rng), 50)
+    windows = torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32))
+    frame_w = zero_velocity_frame_weights(data, 50, t_out, seed=0, loss="position")
+    scores = {n: validation_loss(m, windows, 50, "position", None, data.positions_torch, frame_w)
+              for n, m in models.items()}
+    zv = validation_loss(build_model("zero_velocity", input_size=data.input_size), windows, 50, "position", None,
+                         data.positions_torch, frame_w)
+    best = min(scores, key=scores.get)
+    lines = [f"- `{n}`: {v / zv:.4f}{' (selected)' if n == best else ''}" for n, v in scores.items()]
+    return best, "\n".join(lines)
+
+
 def seeds(train_missing: bool) -> str:
     """Every design of SEED_DESIGNS trained with every seed of ANIMAL_SEEDS, alone and as one ensemble, beside
     the baselines, on the reference's 8 test windows and on windows all along the test subject."""
-    from labpipe.ensemble import ensemble_bundle
     from labpipe.protocols import liex as P
 
     parts = [header(), "",
@@ -254,35 +314,43 @@ def seeds(train_missing: bool) -> str:
              "the whole test subject (`[data] test_stride`), where a difference of a per cent is not the "
              "sampling noise of 8 windows.", ""]
     for species in ("mouse", "fish"):
+        candidates = _animal_candidates(species, train_missing)
+        if not candidates:
+            continue
+        models = {label: _build(folders) for label, (_, folders) in candidates.items()}
+        selected, selection = _animal_selection(species, models)
+        parts += [f"### {species}", ""]
+        for name in SEED_DESIGNS[species]:
+            path = EXPERIMENTS / f"{name}.toml"
+            folders = _seed_folders(name, False)
+            more = "; ".join(f"`labpipe train {path.relative_to(REPO)} --set experiment.seed={s} -o "
+                             f"{f.relative_to(REPO)}`" for s, f in folders[1:])
+            parts += [f"- `{name}`: other seeds {more}; ensemble `labpipe ensemble "
+                      + " ".join(str(f.relative_to(REPO)) for _, f in folders) + f" -o runs/{name}_ensemble`."]
+        parts += ["", f"**Selection** (the model the Table 2 section reports): the lowest zero-velocity-relative "
+                      f"position error on {ANIMAL_VALIDATION} validation windows of 75 frames drawn once from the "
+                      f"held-out blocks of the training subjects, the same for every candidate (each frame's "
+                      f"error weighted by 1 / zero-velocity's there on the training data, averaged over 25 "
+                      f"frames, as a fraction of zero-velocity's own score: below 1 is better than "
+                      f"zero-velocity; the test windows play no part; this rule was written after the test rows "
+                      f"below were seen):", "",
+                  selection, ""]
         stride = DENSE_STRIDE[species]
         test_sets = {"the reference's 8 windows": {},
                      f"every {stride} frames of {P.SPLITS[species].test}": {"data.test_stride": stride}}
         units = "mm" if species == "mouse" else "au"
-        for name in SEED_DESIGNS[species]:
-            path = EXPERIMENTS / f"{name}.toml"
-            folders = _seed_folders(name, train_missing, build_data(load_experiment(path)))
-            if not folders:
-                continue
-            bundles = [load_bundle(f) for _, f in folders]
-            models = {f"seed {seed}": b.build() for (seed, _), b in zip(folders, bundles)}
-            if len(bundles) > 1:
-                models[f"ensemble of the {len(bundles)}"] = ensemble_bundle(bundles, [str(f) for _, f in folders]).build()
-            more = "; ".join(f"`labpipe train {path.relative_to(REPO)} --set experiment.seed={s} -o "
-                             f"{f.relative_to(REPO)}`" for s, f in folders[1:])
-            parts += [f"### {species}: `{name}`", "", f"Other seeds: {more}. Ensemble: `labpipe ensemble "
-                      + " ".join(str(f.relative_to(REPO)) for _, f in folders) + f" -o runs/{name}_ensemble`.", ""]
-            for title, overrides in test_sets.items():
-                exp = load_experiment(path, overrides)
-                data = build_data(exp)
-                t_out = exp.windows.test_output
-                base = build_data(load_experiment(EXPERIMENTS / f"{species}_hmr.toml", overrides))
-                baselines = _animal_baselines(species, base, t_out, overrides)
-                rows = {label: evaluate_model(m, data, 50, t_out)[species] for label, m in models.items()}
-                cols = horizon_frames(data.fps, available=len(next(iter(rows.values()))["mpjpe"]))
-                parts += [format_table(rows | baselines, data.fps, "mpjpe",
-                                       title=f"mean per-joint position error ({units}), {title} "
-                                             f"({len(data.test[species])} windows)"), "",
-                          "Against the best baseline at each horizon:", "", *_misses(rows, baselines, cols), ""]
+        for title, overrides in test_sets.items():
+            exp = load_experiment(EXPERIMENTS / f"{SEED_DESIGNS[species][0]}.toml", overrides)
+            data = build_data(exp)  # the designs share features and test windows
+            t_out = exp.windows.test_output
+            base = build_data(load_experiment(EXPERIMENTS / f"{species}_hmr.toml", overrides))
+            baselines = _animal_baselines(species, base, t_out, overrides)
+            rows = {label: evaluate_model(m, data, 50, t_out)[species] for label, m in models.items()}
+            cols = horizon_frames(data.fps, available=len(next(iter(rows.values()))["mpjpe"]))
+            parts += [format_table(rows | baselines, data.fps, "mpjpe",
+                                   title=f"mean per-joint position error ({units}), {title} "
+                                         f"({len(data.test[species])} windows)"), "",
+                      "Against the best baseline at each horizon:", "", *_misses(rows, baselines, cols), ""]
     return "\n".join(parts).rstrip()
 
 
@@ -473,6 +541,11 @@ def longterm() -> str:
         seed = stats.normalize(walk[:seed_frames])
         pred = stats.unnormalize(rollout(model, seed, frames).astype(np.float64))
         euler = bundle.metrics.get("test", {}).get("walking", {}).get("euler") if path is not None else zv_walking
+        if path is not None and bundle.kind == "ensemble":  # no metrics of its own: its members' experiment's
+            member = load_experiment(EXPERIMENTS / f"{bundle.experiment['experiment']['name']}.toml",
+                                     {"data.test_actions": ["walking"]})
+            member_data = build_data(member)
+            euler = summary(evaluate_model(model, member_data, 50, 100), member_data.fps)["walking"]["euler"]
         short = " / ".join(f"{euler[str(ms)]:.2f}" for ms in (80, 160, 320, 400, 1000)) if euler else "–"
         positions = expmap_to_positions(pred, sk, root="origin")
         r = assess(positions, recorded, sk.parents, ref_lengths, P.FPS)

@@ -6,8 +6,12 @@ Training an HMR on Human3.6M ends in a different local optimum for every
 seed, and the test errors of seeds of one design differ by more than the
 differences between designs (``docs/benchmarks.md``, "HMR: Human3.6M").
 Averaging the forecasts of several seeds removes that part of the error
-which is the seed's own: the mean of K forecasts has at most the mean of
-their squared errors (Jensen), and less wherever the members disagree.
+which is the seed's own: in model space the mean of K forecasts has at
+most the mean of their squared errors (Jensen), and less wherever the
+members disagree. In joint positions, after the non-linear forward
+kinematics, there is no such guarantee: on the Lie-X fish validation
+windows one four-seed ensemble scored worse than each of its members
+(``docs/benchmarks.md``, "HMR: fish and mouse, seed spread"). Measure it.
 
 What is averaged
 ----------------

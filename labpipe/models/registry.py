@@ -37,7 +37,7 @@ from torch import nn
 
 __all__ = ["Forecaster", "MODEL_KINDS", "BUNDLE_KINDS", "build_model", "model_class"]
 
-#: Names accepted by :func:`build_model`, in the order the paper's tables use.
+#: The kinds an experiment trains ([model] kind), in the order the paper's tables use; :func:`build_model` takes these and "ensemble".
 MODEL_KINDS: tuple[str, ...] = (
     "hmr",
     "zero_velocity",
