@@ -381,23 +381,29 @@ def _reference_metric_probe(exp, species: str) -> dict[str, dict[str, list[float
     return out
 
 
-#: one model on all 15 actions each; a design and its second seed side by side, in the order they were tried (last first)
+#: one model on all 15 actions each; a design and its other seeds side by side, in the order they were tried (last first)
 H36M_EXPERIMENTS = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2", "h36m_hmr_radians_reg_h200_seed3",
+                    "h36m_hmr_radians_reg_h200_seed4", "h36m_hmr_radians_reg_h200_seed5",
                     "h36m_hmr_radians_reg",
                     "h36m_hmr_radians_reg_seed2",
                     "h36m_hmr_radians_decay", "h36m_hmr_radians_hw", "h36m_hmr_radians", "h36m_hmr_radians_seed2",
                     "h36m_hmr_zero_ema", "h36m_hmr_zero_ema_seed2", "h36m_hmr")
 #: the design whose rows are printed in full, with its other seeds: the lowest validation loss among the seed-1 runs
 #: that share one validation loss (radians, no horizon weighting: h36m_hmr_radians, _decay, _reg, _reg_h200)
-H36M_CHOSEN = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2", "h36m_hmr_radians_reg_h200_seed3")
+H36M_CHOSEN = ("h36m_hmr_radians_reg_h200", "h36m_hmr_radians_reg_h200_seed2", "h36m_hmr_radians_reg_h200_seed3",
+               "h36m_hmr_radians_reg_h200_seed4", "h36m_hmr_radians_reg_h200_seed5")
+#: ensembles of the chosen design's first n seeds that are selection candidates (three: the first ensemble tried;
+#: all five: added with seeds 4 and 5, before their results were known)
+H36M_ENSEMBLES = (3, 5)
 #: windows of the common validation set on which the chosen design's seeds are compared (each seed's own
 #: validation windows follow its seed, so their losses cannot be compared)
 H36M_SEED_VALIDATION = 2048
 
 
 def _seed_selection(models: dict[str, torch.nn.Module], data) -> tuple[str, str]:
-    """The seed with the lowest loss on one set of validation windows (held-out blocks of the training subjects,
-    drawn with generator seed 0), and a markdown line per seed. Test rows play no part in the choice."""
+    """The candidate (a seed, or an ensemble of seeds) with the lowest loss on one set of validation windows
+    (held-out blocks of the training subjects, drawn with generator seed 0), and a markdown line per candidate.
+    Test rows play no part in the choice."""
     from labpipe.train import sample_windows, validation_loss
 
     rng = np.random.default_rng(0)
@@ -462,15 +468,20 @@ def h36m() -> str:
                      f"best epoch {m.get('best_epoch', -1) + 1}{_best_validation(bundle, trained)}, "
                      f"{m.get('train_wall_s', 0) / 60:.0f} min.")
     shown = [n for n in H36M_CHOSEN if n in results] or present[:1]
-    if len(shown) > 1:  # the chosen design's seeds as one model: the mean of their forecasts
+    ensembles = []
+    for count in H36M_ENSEMBLES:  # the chosen design's seeds as one model: the mean of their forecasts
+        if count > len(shown):
+            continue
         from labpipe.ensemble import ensemble_bundle
 
-        name = f"{shown[0]}_ensemble"
-        models[name] = ensemble_bundle([load_bundle(RUNS / n) for n in shown], [f"runs/{n}" for n in shown]).build()
+        members = shown[:count]
+        name = f"{shown[0]}_ensemble{count}"
+        models[name] = ensemble_bundle([load_bundle(RUNS / n) for n in members], [f"runs/{n}" for n in members]).build()
         results[name] = evaluate_model(models[name], data, 50, 100)
-        notes.insert(0, f"- `{name}`: the mean of the forecasts of " + ", ".join(f"`{n}`" for n in shown)
-                     + f" (`labpipe ensemble {' '.join(f'runs/{n}' for n in shown)} -o runs/{name}`).")
-        shown = [name, *shown]
+        notes.insert(len(ensembles), f"- `{name}`: the mean of the forecasts of " + ", ".join(f"`{n}`" for n in members)
+                     + f" (`labpipe ensemble {' '.join(f'runs/{n}' for n in members)} -o runs/{name}`).")
+        ensembles.append(name)
+    shown = [*ensembles, *shown]
     selected, selection = _seed_selection({n: models[n] for n in shown}, data)
     shown = [selected] + [n for n in shown if n != selected]  # the '(paper)' rows sit under the selected seed
     rows = {}
@@ -486,13 +497,14 @@ def h36m() -> str:
         "of those subjects; test on S5's SRNN windows (8 per action). Every design tried is listed, most recent "
         "first; each one's test rows were seen when it finished, so the order of the designs was informed by them. "
         "The full tables show the design with the lowest validation loss among the seed-1 runs that share one "
-        "validation loss (the radians designs without horizon weighting), with its other seeds and the ensemble "
-        "of its seeds.", "",
+        "validation loss (the radians designs without horizon weighting), with its other seeds and their "
+        "ensembles.", "",
         *notes, "",
-        f"**Seed selection.** The reported model is the one of that design's seeds and their ensemble with the "
+        f"**Seed selection.** The reported model is the one of that design's seeds and seed ensembles with the "
         f"lowest linearized loss on {H36M_SEED_VALIDATION} validation windows of 60 frames drawn once (generator "
         f"seed 0) from the held-out blocks of the training subjects, the same windows for every candidate; the "
-        f"test windows play no part in it (the ensemble's test rows were seen before it became a candidate):", "",
+        f"test windows play no part in it (the test rows of the three-seed ensemble were seen before it became a "
+        f"candidate; seeds 4 and 5 and the five-seed ensemble were made candidates before they were trained):", "",
         selection, "",
         "**mean Euler-angle error over the eight horizons, per action, and where each model misses the bar**", "",
         "The bar (the HMR issue): on Greeting, Posing and Walking Dog the mean at most the HMR paper's and no "
