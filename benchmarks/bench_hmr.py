@@ -336,7 +336,7 @@ def seeds(train_missing: bool) -> str:
                       f"below were seen):", "",
                   selection, ""]
         stride = DENSE_STRIDE[species]
-        test_sets = {"the reference's 8 windows": {},
+        test_sets = {"the reference's test windows": {},
                      f"every {stride} frames of {P.SPLITS[species].test}": {"data.test_stride": stride}}
         units = "mm" if species == "mouse" else "au"
         for title, overrides in test_sets.items():

@@ -22,7 +22,8 @@ dropout.
 Rebuilding a model
 ------------------
 Each instance carries ``config``: a JSON-serialisable dict of plain ints,
-floats, strings and bools, ``input_size`` included, such that
+floats, strings and bools (an ensemble's ``members``: a list of such
+``{"kind", "config"}`` dicts), ``input_size`` included, such that
 ``build_model(model.kind, **model.config)`` constructs the same architecture
 (the same ``state_dict`` keys and shapes); the weights are then restored
 with ``load_state_dict``.
