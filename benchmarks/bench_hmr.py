@@ -457,9 +457,9 @@ def h36m() -> str:
     exp = load_experiment(EXPERIMENTS / f"{present[0]}.toml")
     data = build_data(exp)  # the same data for each: they differ in model and training only
     zv = evaluate_model(build_model("zero_velocity", input_size=data.input_size), data, 50, 100)
-    results, models, notes = {}, {}, []
+    results, models, bundles, notes = {}, {}, {}, []
     for name in present:
-        bundle = load_bundle(RUNS / name)
+        bundle = bundles[name] = load_bundle(RUNS / name)
         models[name] = bundle.build()
         results[name] = evaluate_model(models[name], data, 50, 100)
         m, trained = bundle.metrics, load_experiment(EXPERIMENTS / f"{name}.toml")
@@ -476,7 +476,7 @@ def h36m() -> str:
 
         members = shown[:count]
         name = f"{shown[0]}_ensemble{count}"
-        models[name] = ensemble_bundle([load_bundle(RUNS / n) for n in members], [f"runs/{n}" for n in members]).build()
+        models[name] = ensemble_bundle([bundles[n] for n in members], [f"runs/{n}" for n in members]).build()
         results[name] = evaluate_model(models[name], data, 50, 100)
         notes.insert(len(ensembles), f"- `{name}`: the mean of the forecasts of " + ", ".join(f"`{n}`" for n in members)
                      + f" (`labpipe ensemble {' '.join(f'runs/{n}' for n in members)} -o runs/{name}`).")
@@ -542,6 +542,7 @@ def longterm() -> str:
             "2 x recorded max | frozen | exploded | mean speed per 10 s (mm/s) | S5 walking Euler error 80 / 160 / 320 / 400 / 1000 ms |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     candidates = [("zero_velocity", None)] + [(p.name, p) for p in sorted(RUNS.glob("h36m_*")) if (p / "model.json").exists()]
+    member_data: dict[str, object] = {}  # experiment name -> its data with S5 walking as the test set
     for name, path in candidates:
         if path is None:
             stats = P.NormStats.from_sequences([walk])
@@ -554,10 +555,12 @@ def longterm() -> str:
         pred = stats.unnormalize(rollout(model, seed, frames).astype(np.float64))
         euler = bundle.metrics.get("test", {}).get("walking", {}).get("euler") if path is not None else zv_walking
         if path is not None and bundle.kind == "ensemble":  # no metrics of its own: its members' experiment's
-            member = load_experiment(EXPERIMENTS / f"{bundle.experiment['experiment']['name']}.toml",
-                                     {"data.test_actions": ["walking"]})
-            member_data = build_data(member)
-            euler = summary(evaluate_model(model, member_data, 50, 100), member_data.fps)["walking"]["euler"]
+            member = bundle.experiment["experiment"]["name"]
+            if member not in member_data:  # ensembles of one design share its (slow to build) walking windows
+                member_data[member] = build_data(load_experiment(EXPERIMENTS / f"{member}.toml",
+                                                                 {"data.test_actions": ["walking"]}))
+            d = member_data[member]
+            euler = summary(evaluate_model(model, d, 50, 100), d.fps)["walking"]["euler"]
         short = " / ".join(f"{euler[str(ms)]:.2f}" for ms in (80, 160, 320, 400, 1000)) if euler else "–"
         positions = expmap_to_positions(pred, sk, root="origin")
         r = assess(positions, recorded, sk.parents, ref_lengths, P.FPS)
